@@ -1,0 +1,102 @@
+"""The recalibrator's parameters: one table shared by the node (ROS parameters) and `selfcal replay` (YAML).
+
+ROS-free on purpose, so replay and tests validate parameters exactly as the node does.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from selfcal_ros.errors import UserError
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    name: str
+    default: Any
+    description: str
+    min: float | None = None
+    max: float | None = None
+    choices: tuple[str, ...] | None = None
+    read_only: bool = False  # True: needs a restart (device, model), not changeable at run time
+
+
+PARAMS: tuple[ParamSpec, ...] = (
+    ParamSpec("device", "auto", "Torch device for fine-tuning: auto (cuda if present), cpu or cuda",
+              choices=("auto", "cpu", "cuda"), read_only=True),
+    ParamSpec("model_path", "", "Checkpoint to fine-tune; empty = the bundled default model", read_only=True),
+    ParamSpec("camera_model", "pinhole", "Camera model learned by the IntrinsicNet",
+              choices=("pinhole",), read_only=True),
+    ParamSpec("net_width", 320, "Network input width in pixels (K is rescaled to the image size)", 64, 2048,
+              read_only=True),
+    ParamSpec("net_height", 96, "Network input height in pixels", 32, 1024, read_only=True),
+    ParamSpec("calibration_file", "", "camera_info YAML where accepted calibrations are persisted; empty = "
+              "$HOME/.ros/selfcal_ros/<camera_name>.yaml"),
+    ParamSpec("steps_per_round", 10, "Fine-tuning steps in one round", 1, 1000),
+    ParamSpec("triplets_per_step", 4, "Triplets per fine-tuning batch", 1, 64),
+    ParamSpec("buffer_size", 64, "Most triplets kept in the buffer (oldest dropped)", 3, 10000),
+    ParamSpec("lr_intrinsics", 1e-2, "Adam learning rate of the IntrinsicNet", 0.0, 1.0),
+    ParamSpec("lr_pose", 1e-4, "Adam learning rate of the pose net", 0.0, 1.0),
+    ParamSpec("min_keyframe_motion_px", 1.0, "Median image motion (px at net size) below which a frame is skipped",
+              0.0, 100.0),
+    ParamSpec("max_time_gap_s", 0.5, "Largest gap between frames of one triplet", 0.001, 60.0),
+    ParamSpec("aspect_tie", True, "Tie fy = fx * nominal aspect ratio"),
+    ParamSpec("stable_rounds", 3, "Rounds over which an estimate must be stable before it is accepted", 1, 100),
+    ParamSpec("stability_tol", 0.005, "Largest relative spread of fx over the stable rounds", 0.0, 1.0),
+    ParamSpec("max_deviation", 0.3, "Largest relative deviation from the nominal K that is plausible", 0.0, 1.0),
+    ParamSpec("min_loss_gain", 0.0, "Relative photometric-loss gain over the published K needed to accept",
+              0.0, 1.0),
+    ParamSpec("diagnostics_period_s", 1.0, "Period of /diagnostics messages", 0.05, 60.0),
+    ParamSpec("queue_size", 8, "Most decoded frames waiting for the worker (older ones are dropped)", 1, 1000),
+    ParamSpec("seed", 0, "Random seed of the fine-tuning", 0, 2**31 - 1, read_only=True),
+)
+
+SPECS: dict[str, ParamSpec] = {p.name: p for p in PARAMS}
+
+
+def check_value(name: str, value: Any) -> Any:
+    """Return `value` (ints widened to float where the default is float) or raise UserError naming the problem."""
+    spec = SPECS.get(name)
+    if spec is None:
+        raise UserError(f"unknown parameter '{name}' (known: {', '.join(SPECS)})")
+    want = type(spec.default)
+    if want is float and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    if type(value) is not want:
+        raise UserError(f"parameter '{name}' must be {want.__name__}, got {type(value).__name__} {value!r}")
+    if want is float and not math.isfinite(value):
+        raise UserError(f"parameter '{name}' must be finite, got {value!r}")
+    if spec.min is not None and not (spec.min <= value <= spec.max):
+        raise UserError(f"parameter '{name}' = {value!r} is out of range [{spec.min}, {spec.max}]")
+    if spec.choices is not None and value not in spec.choices:
+        raise UserError(f"parameter '{name}' = {value!r} is not one of {', '.join(spec.choices)}")
+    return value
+
+
+def defaults() -> dict[str, Any]:
+    return {p.name: p.default for p in PARAMS}
+
+
+def load_params_yaml(path: str, node_name: str = "recalibrator") -> dict[str, Any]:
+    """Read a ROS 2 parameter file (`<node>: ros__parameters: {...}` or `/**:`) into a checked dict over defaults."""
+    import yaml
+
+    try:
+        with open(path, encoding="utf-8") as f:
+            doc = yaml.safe_load(f)
+    except OSError as e:
+        raise UserError(f"cannot read parameter file {path}: {e.strerror}") from None
+    except yaml.YAMLError as e:
+        raise UserError(f"parameter file {path} is not valid YAML: {str(e).splitlines()[0]}") from None
+    params = defaults()
+    if doc is None:
+        return params
+    if not isinstance(doc, dict):
+        raise UserError(f"parameter file {path}: expected a mapping of node names")
+    for key in (node_name, f"/{node_name}", "/**"):
+        section = doc.get(key)
+        if isinstance(section, dict) and isinstance(section.get("ros__parameters"), dict):
+            for name, value in section["ros__parameters"].items():
+                params[name] = check_value(name, value)
+    return params

@@ -1,0 +1,57 @@
+"""Declare the parameter table of `selfcal_ros.params` on an rclpy node, with descriptions, ranges and checks."""
+from __future__ import annotations
+
+from typing import Any
+
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
+from rclpy.node import Node
+
+from selfcal_ros.errors import UserError
+from selfcal_ros.params import PARAMS, SPECS, check_value
+
+
+def _descriptor(spec) -> ParameterDescriptor:
+    d = ParameterDescriptor(description=spec.description, read_only=spec.read_only)
+    if spec.choices:
+        d.additional_constraints = "one of: " + ", ".join(spec.choices)
+    if spec.min is not None and isinstance(spec.default, float):
+        d.floating_point_range = [FloatingPointRange(from_value=float(spec.min), to_value=float(spec.max))]
+    elif spec.min is not None and isinstance(spec.default, int) and not isinstance(spec.default, bool):
+        d.integer_range = [IntegerRange(from_value=int(spec.min), to_value=int(spec.max), step=1)]
+    return d
+
+
+def declare_all(node: Node) -> dict[str, Any]:
+    """Declare every parameter; overrides from --params-file / -p are checked. Raises UserError on a bad one."""
+    values: dict[str, Any] = {}
+    for spec in PARAMS:
+        try:
+            p = node.declare_parameter(spec.name, spec.default, _descriptor(spec))
+        except InvalidParameterTypeException as e:
+            got = type(e.args[0].value).__name__ if e.args and hasattr(e.args[0], "value") else "another type"
+            raise UserError(f"parameter '{spec.name}' must be {type(spec.default).__name__}, got {got}") from None
+        except InvalidParameterValueException:
+            override = node._parameter_overrides.get(spec.name)  # noqa: SLF001 - only to name the bad value
+            value = override.value if override is not None else "?"
+            raise UserError(f"parameter '{spec.name}' = {value!r} is out of range [{spec.min}, {spec.max}]") from None
+        values[spec.name] = check_value(spec.name, p.value)
+    return values
+
+
+def make_set_callback(on_change):
+    """A set-parameters callback that validates with `check_value` and hands accepted values to `on_change`."""
+
+    def callback(params) -> SetParametersResult:
+        updates = {}
+        for p in params:
+            if p.name not in SPECS:
+                continue  # rclpy's own (use_sim_time, ...)
+            try:
+                updates[p.name] = check_value(p.name, p.value)
+            except UserError as e:
+                return SetParametersResult(successful=False, reason=str(e))
+        on_change(updates)
+        return SetParametersResult(successful=True)
+
+    return callback
