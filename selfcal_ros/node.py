@@ -21,6 +21,22 @@ def _parse_cli(argv: list[str]) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
+def _check_params_files(argv: list[str]) -> None:
+    """rcl reports a missing or broken --params-file with a traceback-worthy error; say it in one line instead."""
+    import yaml
+
+    for flag, path in zip(argv, argv[1:]):
+        if flag != "--params-file":
+            continue
+        try:
+            with open(path, encoding="utf-8") as f:
+                yaml.safe_load(f)
+        except OSError as e:
+            raise UserError(f"cannot read parameter file {path}: {e.strerror}") from None
+        except yaml.YAMLError as e:
+            raise UserError(f"parameter file {path} is not valid YAML: {str(e).splitlines()[0]}") from None
+
+
 def main(argv: list[str] | None = None) -> int:
     import rclpy
     from rclpy.executors import ExternalShutdownException
@@ -29,8 +45,16 @@ def main(argv: list[str] | None = None) -> int:
     from selfcal_ros.ros_params import declare_all, make_set_callback
 
     argv = sys.argv if argv is None else argv
-    args = _parse_cli(rclpy.utilities.remove_ros_args(argv)[1:])
-    rclpy.init(args=argv)
+    try:
+        _check_params_files(argv)
+        args = _parse_cli(rclpy.utilities.remove_ros_args(argv)[1:])
+        rclpy.init(args=argv)
+    except UserError as e:
+        print(f"recalibrator: error: {e}", file=sys.stderr)
+        return 2
+    except RuntimeError as e:  # rcl's RCLInvalidROSArgsError and kin: malformed --ros-args
+        print(f"recalibrator: error: {str(e).splitlines()[0]}", file=sys.stderr)
+        return 2
     node = Node(NODE_NAME)
     code = 0
     try:

@@ -22,18 +22,24 @@ def _descriptor(spec) -> ParameterDescriptor:
     return d
 
 
+def _override(node: Node, name: str) -> Any:
+    """The value given on the command line / params file for `name` (only to name it in an error)."""
+    p = node._parameter_overrides.get(name)  # noqa: SLF001 - rclpy keeps overrides only there
+    return p.value if p is not None else None
+
+
 def declare_all(node: Node) -> dict[str, Any]:
     """Declare every parameter; overrides from --params-file / -p are checked. Raises UserError on a bad one."""
     values: dict[str, Any] = {}
     for spec in PARAMS:
         try:
             p = node.declare_parameter(spec.name, spec.default, _descriptor(spec))
-        except InvalidParameterTypeException as e:
-            got = type(e.args[0].value).__name__ if e.args and hasattr(e.args[0], "value") else "another type"
-            raise UserError(f"parameter '{spec.name}' must be {type(spec.default).__name__}, got {got}") from None
+        except InvalidParameterTypeException:
+            value = _override(node, spec.name)
+            raise UserError(f"parameter '{spec.name}' must be {type(spec.default).__name__}, "
+                            f"got {type(value).__name__} {value!r}") from None
         except InvalidParameterValueException:
-            override = node._parameter_overrides.get(spec.name)  # noqa: SLF001 - only to name the bad value
-            value = override.value if override is not None else "?"
+            value = _override(node, spec.name)
             raise UserError(f"parameter '{spec.name}' = {value!r} is out of range [{spec.min}, {spec.max}]") from None
         values[spec.name] = check_value(spec.name, p.value)
     return values
