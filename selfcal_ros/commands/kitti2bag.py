@@ -1,0 +1,55 @@
+"""`selfcal kitti2bag DRIVE_DIR OUT`: one camera of a KITTI raw drive -> a ROS 2 bag (image + nominal/true info)."""
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("kitti2bag", help="convert a KITTI raw drive to a ROS 2 bag",
+                       description="Convert image_0N of a KITTI raw drive (calib_cam_to_cam.txt in the date folder "
+                       "or the drive) to a bag: /camera/image_raw (rgb8 for cameras 2, 3; mono8 for 0, 1) with the "
+                       "drive's timestamps (10 Hz when it has none), /camera/camera_info (nominal K) and "
+                       "/ground_truth/camera_info (P_rect_0N).")
+    p.add_argument("drive", help="drive folder, e.g. 2011_09_26/2011_09_26_drive_0001_sync")
+    p.add_argument("out", help="output bag folder, e.g. drive.mcap")
+    p.add_argument("--camera", type=int, choices=(0, 1, 2, 3), default=2, help="KITTI camera (default 2)")
+    p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap", help="bag storage (default mcap)")
+    p.add_argument("--nominal-error", type=float, default=0.0, metavar="E",
+                   help="/camera/camera_info K off by this fraction per parameter (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the nominal-error directions (default 0)")
+    p.add_argument("--frame-id", default=None, help="header frame_id (default: KITTI camera name)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output bag")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from selfcal_ros.data.bags import write_sequence_bag
+    from selfcal_ros.data.camerainfo import camera_info_dict, perturb_K
+    from selfcal_ros.data.kitti import load_drive
+    from selfcal_ros.errors import UserError
+
+    if not 0 <= args.nominal_error < 1:
+        raise UserError(f"--nominal-error must be in [0, 1), got {args.nominal_error}")
+    drive = load_drive(args.drive, args.camera)
+    frame_id = args.frame_id or drive.frame_id
+    truth = camera_info_dict(drive.K, drive.width, drive.height, frame_id)
+    nominal = camera_info_dict(perturb_K(drive.K, args.nominal_error, args.seed), drive.width, drive.height,
+                               frame_id)
+
+    def frames():
+        for stamp, image in tqdm(zip(drive.stamps_ns, drive.images()), total=len(drive), desc="kitti2bag",
+                                 unit="frame", leave=False, disable=None):   # bar on a terminal only
+            if image.shape[:2] != (drive.height, drive.width):
+                raise UserError(f"frame sizes differ within {drive.path}: {image.shape[1]}x{image.shape[0]} vs "
+                                f"{drive.width}x{drive.height}")
+            yield int(stamp), image
+
+    out = write_sequence_bag(args.out, frames(), nominal, truth, storage=args.storage,
+                             encoding="rgb8" if drive.colour else "mono8", frame_id=frame_id,
+                             overwrite=args.overwrite)
+    K = drive.K
+    print(f"wrote {out}: {len(drive)} frames {drive.width}x{drive.height} from camera {drive.camera}, "
+          f"fx={K[0, 0]:.4f} fy={K[1, 1]:.4f} cx={K[0, 2]:.4f} cy={K[1, 2]:.4f}")
+    return 0

@@ -1,0 +1,75 @@
+"""`selfcal synth OUT`: render a synthetic driving sequence with known K, depth and poses into a bag or KITTI layout."""
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("synth", help="render a synthetic sequence with ground-truth K, depth and poses",
+                       description="Render a textured synthetic street along a chosen motion. Default: a ROS 2 "
+                       "bag (a rosbag2 folder) with /camera/image_raw (rgb8), /camera/camera_info (the nominal K) "
+                       "and /ground_truth/camera_info (the true K). --format kitti writes the KITTI raw layout "
+                       "instead, plus GT depth and poses. Same seed, same output.")
+    p.add_argument("out", help="output bag folder (e.g. seq.mcap), or the KITTI root folder with --format kitti")
+    p.add_argument("--motion", choices=("turns", "straight", "stationary", "mixed"), default="turns",
+                   help="turns: S-curves, yaw 0.5-1 deg/frame plus pitch/roll; straight: forward only; "
+                   "stationary: no motion; mixed: segments of all three (default: turns)")
+    p.add_argument("--frames", type=int, default=40, help="number of frames at 10 Hz (default 40)")
+    p.add_argument("--seed", type=int, default=0, help="scene, texture and motion seed (default 0)")
+    p.add_argument("--width", type=int, default=640, help="image width (default 640)")
+    p.add_argument("--height", type=int, default=192, help="image height (default 192)")
+    for name in ("fx", "fy", "cx", "cy"):
+        p.add_argument(f"--{name}", type=float, default=None,
+                       help=f"true {name} in pixels (default: KITTI's P_rect_02 scaled to the size)")
+    p.add_argument("--pitch-roll", type=float, default=0.3, metavar="DEG",
+                   help="suspension pitch and roll rate in deg/frame for turns; 0 = yaw only (default 0.3)")
+    p.add_argument("--nominal-error", type=float, default=0.0, metavar="E",
+                   help="/camera/camera_info K off by this fraction per parameter, seeded direction (default 0)")
+    p.add_argument("--format", choices=("bag", "kitti"), default="bag", help="output format (default bag)")
+    p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap", help="bag storage (default mcap)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output bag")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    import numpy as np
+    from tqdm import tqdm
+
+    from selfcal_ros.data.bags import write_sequence_bag
+    from selfcal_ros.data.camerainfo import camera_info_dict
+    from selfcal_ros.data.synthetic import FRAME_ID, SyntheticRenderer, SyntheticSequence, write_kitti
+    from selfcal_ros.errors import UserError
+
+    try:
+        r = SyntheticRenderer(args.motion, args.frames, args.seed, args.width, args.height, args.fx, args.fy,
+                              args.cx, args.cy, args.pitch_roll, args.nominal_error)
+    except ValueError as e:
+        raise UserError(str(e)) from None
+    bar = tqdm(total=len(r), desc="synth", unit="frame", leave=False, disable=None)   # bar on a terminal only
+    if args.format == "bag":
+        def frames():
+            for stamp, image, _ in r.frames():
+                yield stamp, image
+                bar.update()
+        out = write_sequence_bag(args.out, frames(), camera_info_dict(r.K_nominal, r.width, r.height, FRAME_ID),
+                                 camera_info_dict(r.K, r.width, r.height, FRAME_ID), storage=args.storage,
+                                 encoding="rgb8", frame_id=FRAME_ID, overwrite=args.overwrite)
+    else:
+        images = np.empty((len(r), r.height, r.width, 3), np.uint8)
+        depth = np.empty((len(r), r.height, r.width), np.float32)
+        for i in range(len(r)):
+            images[i], depth[i] = r.render(i)
+            bar.update()
+        seq = SyntheticSequence(images, depth, r.poses, r.K, r.K_nominal, r.stamps_ns / 1e9, r.motion,
+                                list(r.labels), r.stamps_ns)
+        try:
+            out = write_kitti(seq, Path(args.out), drive=args.seed % 10000)
+        except OSError as e:
+            raise UserError(f"cannot write {args.out}: {e}") from None
+    bar.close()
+    K = r.K
+    print(f"wrote {out}: {len(r)} frames {r.width}x{r.height}, motion {r.motion}, "
+          f"true fx={K[0, 0]:.4f} fy={K[1, 1]:.4f} cx={K[0, 2]:.4f} cy={K[1, 2]:.4f}")
+    return 0

@@ -1,0 +1,249 @@
+"""KITTI raw drives (images, timestamps, rectified calibration) and the eigen / eigen_zhou split files.
+
+Layout: <date>/calib_cam_to_cam.txt and <date>/<date>_drive_XXXX_sync/image_0N/{data/*.png, timestamps.txt}.
+Cameras 0, 1 are grey, 2, 3 colour. K of camera N is the left 3x3 of P_rect_0N at size S_rect_0N (the images are
+rectified); a calib file may hold only those fields.
+"""
+from __future__ import annotations
+
+import calendar
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import cv2
+import numpy as np
+
+from selfcal_ros.data.camerainfo import scale_K
+from selfcal_ros.errors import UserError
+
+SPLITS_DIR = Path(__file__).resolve().parents[1] / "assets" / "splits"
+FRAME_PERIOD_NS = 100_000_000                    # 10 Hz, when a drive has no timestamps.txt
+FALLBACK_EPOCH_NS = 1_317_000_000 * 10**9        # 2011-09-26 UTC: used when the drive's date cannot be parsed
+FRAME_IDS = {0: "camera_gray_left", 1: "camera_gray_right", 2: "camera_color_left", 3: "camera_color_right"}
+_IMAGE_EXT = (".png", ".jpg", ".jpeg")
+
+
+@dataclass
+class KittiDrive:
+    """One camera of one drive. image_paths: sorted frame files; stamps_ns: (N,) int64; K: (3, 3) at the images'
+    actual size (width, height); colour: True for cameras 2, 3."""
+    path: Path
+    camera: int
+    image_paths: list[Path]
+    stamps_ns: np.ndarray
+    K: np.ndarray
+    width: int
+    height: int
+    calib_path: Path
+
+    @property
+    def colour(self) -> bool:
+        return self.camera in (2, 3)
+
+    @property
+    def frame_id(self) -> str:
+        return FRAME_IDS[self.camera]
+
+    def __len__(self) -> int:
+        return len(self.image_paths)
+
+    def images(self) -> Iterator[np.ndarray]:
+        """(H, W, 3) uint8 RGB for colour cameras, (H, W) uint8 for grey ones, in frame order."""
+        for p in self.image_paths:
+            yield load_image(p, self.colour)
+
+
+def load_image(path: Path, colour: bool = True) -> np.ndarray:
+    """A KITTI frame: (H, W, 3) uint8 RGB when `colour`, else (H, W) uint8 (16-bit files keep their top 8 bits)."""
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise UserError(f"cannot read image {path}")
+    if img.dtype == np.uint16:
+        img = (img >> 8).astype(np.uint8)
+    if colour:
+        if img.ndim == 2:
+            return np.repeat(img[..., None], 3, axis=2)
+        return cv2.cvtColor(img, cv2.COLOR_BGRA2RGB if img.shape[2] == 4 else cv2.COLOR_BGR2RGB)
+    if img.ndim == 3:
+        return cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
+    return img
+
+
+def read_calib(path: str | Path) -> dict[str, np.ndarray]:
+    """A KITTI calib file (`key: v1 v2 ...` lines) -> {key: float64 array}. Non-numeric values (calib_time) skipped."""
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise UserError(f"cannot read calibration {p}: {e}") from None
+    out: dict[str, np.ndarray] = {}
+    for line in text.splitlines():
+        key, sep, value = line.partition(":")
+        if not sep:
+            continue
+        try:
+            out[key.strip()] = np.array([float(x) for x in value.split()], np.float64)
+        except ValueError:
+            continue
+    return out
+
+
+def camera_intrinsics(calib: dict[str, np.ndarray], camera: int,
+                      source: str = "calib") -> tuple[np.ndarray, tuple[int, int] | None]:
+    """(K (3, 3), (width, height) from S_rect_0N or None) of `camera` in a parsed calib file."""
+    key = f"P_rect_0{camera}"
+    P = calib.get(key)
+    if P is None or P.size != 12:
+        raise UserError(f"{source}: no valid {key} (12 numbers) for camera {camera}")
+    K = P.reshape(3, 4)[:, :3].copy()
+    if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise UserError(f"{source}: {key} has invalid focal lengths")
+    size = calib.get(f"S_rect_0{camera}")
+    return K, (int(round(size[0])), int(round(size[1]))) if size is not None and size.size == 2 else None
+
+
+def find_calib(drive_dir: Path) -> Path:
+    """calib_cam_to_cam.txt in the drive folder's parent (the date folder, KITTI's layout) or the drive itself."""
+    for p in (drive_dir.parent / "calib_cam_to_cam.txt", drive_dir / "calib_cam_to_cam.txt"):
+        if p.is_file():
+            return p
+    raise UserError(f"no calib_cam_to_cam.txt next to {drive_dir} (looked in {drive_dir.parent} and the drive)")
+
+
+def _parse_stamp(line: str) -> int:
+    """'2011-09-26 13:02:25.964389445' -> ns since the epoch (UTC), exact to the nanosecond."""
+    m = re.fullmatch(r"(\d{4})-(\d{2})-(\d{2})[ T](\d{2}):(\d{2}):(\d{2})(?:\.(\d{1,9}))?", line.strip())
+    if not m:
+        raise ValueError(line)
+    y, mo, d, h, mi, s = (int(x) for x in m.groups()[:6])
+    frac = (m.group(7) or "").ljust(9, "0")
+    return calendar.timegm((y, mo, d, h, mi, s)) * 10**9 + int(frac)
+
+
+def read_timestamps(path: str | Path) -> np.ndarray:
+    """KITTI timestamps.txt -> (N,) int64 ns. Blank lines are skipped; a malformed line is a UserError."""
+    out = []
+    for i, line in enumerate(Path(path).read_text().splitlines()):
+        if not line.strip():
+            continue
+        try:
+            out.append(_parse_stamp(line))
+        except ValueError:
+            raise UserError(f"{path}:{i + 1}: not a KITTI timestamp: {line.strip()[:40]!r}") from None
+    return np.asarray(out, np.int64)
+
+
+def write_timestamps(path: str | Path, stamps_ns: np.ndarray) -> None:
+    """(N,) int64 ns -> KITTI timestamps.txt ('YYYY-MM-DD HH:MM:SS.nnnnnnnnn' per line, UTC)."""
+    import time
+
+    lines = []
+    for ns in np.asarray(stamps_ns, np.int64):
+        sec, frac = divmod(int(ns), 10**9)
+        lines.append(time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime(sec)) + f".{frac:09d}")
+    Path(path).write_text("\n".join(lines) + "\n")
+
+
+def write_calib(path: str | Path, K: np.ndarray, size: tuple[int, int], camera: int = 2) -> None:
+    """A minimal calib_cam_to_cam.txt for rectified images: S_rect/R_rect/P_rect of `camera` (+ R_rect_00)."""
+    P = np.zeros((3, 4))
+    P[:, :3] = K
+    fmt = lambda a: " ".join(f"{x:.12e}" for x in np.ravel(a))  # noqa: E731
+    n = f"0{camera}"
+    text = ["calib_time: synthetic", f"S_0{camera}: {fmt(size)}", f"K_0{camera}: {fmt(K)}",
+            f"D_0{camera}: {fmt(np.zeros(5))}", f"R_0{camera}: {fmt(np.eye(3))}", f"T_0{camera}: {fmt(np.zeros(3))}",
+            f"S_rect_{n}: {fmt(size)}", f"R_rect_{n}: {fmt(np.eye(3))}", f"P_rect_{n}: {fmt(P)}"]
+    if camera != 0:
+        text.insert(1, f"R_rect_00: {fmt(np.eye(3))}")
+    Path(path).write_text("\n".join(text) + "\n")
+
+
+def _date_epoch_ns(drive_dir: Path) -> int:
+    m = re.match(r"(\d{4})_(\d{2})_(\d{2})", drive_dir.name) or re.match(r"(\d{4})_(\d{2})_(\d{2})",
+                                                                        drive_dir.parent.name)
+    if m:
+        try:
+            return calendar.timegm((int(m[1]), int(m[2]), int(m[3]), 0, 0, 0)) * 10**9
+        except (ValueError, OverflowError):
+            pass
+    return FALLBACK_EPOCH_NS
+
+
+def load_drive(drive_dir: str | Path, camera: int = 2) -> KittiDrive:
+    """Index one camera of a KITTI raw drive (no images are decoded except the first, for its size)."""
+    if camera not in FRAME_IDS:
+        raise UserError(f"KITTI camera must be 0, 1, 2 or 3, got {camera}")
+    drive = Path(drive_dir)
+    if not drive.is_dir():
+        raise UserError(f"KITTI drive folder not found: {drive}")
+    cam_dir = drive / f"image_0{camera}"
+    data_dir = cam_dir / "data"
+    paths = sorted(p for p in data_dir.iterdir() if p.suffix.lower() in _IMAGE_EXT) if data_dir.is_dir() else []
+    if not paths:
+        have = sorted(p.name for p in drive.glob("image_0?") if (p / "data").is_dir())
+        raise UserError(f"no images in {data_dir}" + (f" (cameras present: {', '.join(have)})" if have else ""))
+    calib_path = find_calib(drive)
+    K, size = camera_intrinsics(read_calib(calib_path), camera, str(calib_path))
+    first = load_image(paths[0], camera in (2, 3))
+    h, w = first.shape[:2]
+    if size is not None and size != (w, h):
+        K = scale_K(K, size, (w, h))           # images resized after rectification: K follows them
+    ts_file = cam_dir / "timestamps.txt"
+    if ts_file.is_file():
+        stamps = read_timestamps(ts_file)
+        if len(stamps) < len(paths):
+            raise UserError(f"{ts_file}: {len(stamps)} timestamps for {len(paths)} images")
+        stamps = stamps[:len(paths)]
+    else:
+        stamps = _date_epoch_ns(drive) + np.arange(len(paths), dtype=np.int64) * FRAME_PERIOD_NS
+    return KittiDrive(drive, camera, paths, stamps, K, w, h, calib_path)
+
+
+# ---------------------------------------------------------------------------------------------- splits
+
+@dataclass(frozen=True)
+class SplitEntry:
+    """One split line `<date>/<drive> <frame> <l|r>`; camera 2 for l, 3 for r."""
+    folder: str
+    frame: int
+    side: str
+
+    @property
+    def camera(self) -> int:
+        return 2 if self.side == "l" else 3
+
+    def image_path(self, root: str | Path, ext: str = ".png") -> Path:
+        """Where the frame lives under a KITTI raw root."""
+        return Path(root) / self.folder / f"image_0{self.camera}" / "data" / f"{self.frame:010d}{ext}"
+
+
+def read_split_file(path: str | Path) -> list[SplitEntry]:
+    """Parse an eigen / eigen_zhou style split file."""
+    p = Path(path)
+    if not p.is_file():
+        raise UserError(f"split file not found: {p}")
+    out = []
+    for i, line in enumerate(p.read_text().splitlines()):
+        parts = line.split()
+        if not parts:
+            continue
+        if len(parts) != 3 or parts[2] not in ("l", "r") or not parts[1].isdigit():
+            raise UserError(f"{p}:{i + 1}: expected '<date>/<drive> <frame> <l|r>', got {line.strip()[:60]!r}")
+        out.append(SplitEntry(parts[0], int(parts[1]), parts[2]))
+    return out
+
+
+def load_split(name: str | Path, part: str | None = None) -> list[SplitEntry]:
+    """A split by file path, or a shipped one by name: load_split("eigen_zhou", "train"), ("eigen", "test")."""
+    p = Path(name)
+    if p.is_file():
+        return read_split_file(p)
+    if part is None:
+        raise UserError(f"split {name!r} is not a file; give a part too, e.g. load_split('eigen_zhou', 'train')")
+    shipped = SPLITS_DIR / str(name) / f"{part}_files.txt"
+    if not shipped.is_file():
+        have = sorted(f"{d.name}/{f.stem[:-6]}" for d in SPLITS_DIR.glob("*") for f in d.glob("*_files.txt"))
+        raise UserError(f"no split {name}/{part} (shipped: {', '.join(have) or 'none'})")
+    return read_split_file(shipped)
