@@ -1,17 +1,36 @@
 # Default parameters of the recalibrator node (ros2 run selfcal_ros recalibrator --ros-args --params-file THIS).
+# Every parameter is listed with its default; descriptions and ranges: `selfcal_ros/params.py`.
 recalibrator:
   ros__parameters:
     device: auto
     model_path: ""
     camera_model: pinhole
-    net_width: 320
-    net_height: 96
+    net_width: 0
+    net_height: 0
+    calibration_file: ""
     steps_per_round: 10
     triplets_per_step: 4
     buffer_size: 64
     lr_intrinsics: 0.01
     lr_pose: 0.0001
+    min_keyframe_motion_px: 1.0
+    max_time_gap_s: 0.5
     aspect_tie: true
+    min_excitation_deg: 0.2
     stable_rounds: 3
     stability_tol: 0.005
     max_deviation: 0.3
+    min_loss_gain: 0.0
+    min_change: 0.001
+    aggregate_rounds: 5
+    holdout_every: 4
+    holdout_triplets: 8
+    keyframes_per_round: 2
+    idle_rounds: 5
+    camera_name: camera
+    depth_backend: torch
+    onnx_depth_path: ""
+    threads: 1
+    diagnostics_period_s: 1.0
+    queue_size: 8
+    seed: 0

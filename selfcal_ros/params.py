@@ -28,9 +28,10 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("model_path", "", "Checkpoint to fine-tune; empty = the bundled default model", read_only=True),
     ParamSpec("camera_model", "pinhole", "Camera model learned by the IntrinsicNet",
               choices=("pinhole",), read_only=True),
-    ParamSpec("net_width", 320, "Network input width in pixels (K is rescaled to the image size)", 64, 2048,
-              read_only=True),
-    ParamSpec("net_height", 96, "Network input height in pixels", 32, 1024, read_only=True),
+    ParamSpec("net_width", 0, "Network input width in pixels, a multiple of 32 (K is rescaled to the image size); "
+              "0 = the checkpoint's training width", 0, 2048, read_only=True),
+    ParamSpec("net_height", 0, "Network input height in pixels, a multiple of 32; 0 = the checkpoint's training "
+              "height", 0, 1024, read_only=True),
     ParamSpec("calibration_file", "", "camera_info YAML where accepted calibrations are persisted; empty = "
               "$HOME/.ros/selfcal_ros/<camera_name>.yaml"),
     ParamSpec("steps_per_round", 10, "Fine-tuning steps in one round", 1, 1000),
@@ -47,6 +48,24 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("max_deviation", 0.3, "Largest relative deviation from the nominal K that is plausible", 0.0, 1.0),
     ParamSpec("min_loss_gain", 0.0, "Relative photometric-loss gain over the published K needed to accept",
               0.0, 1.0),
+    ParamSpec("min_excitation_deg", 0.2, "Rotation (deg per keyframe step) that makes a parameter observable: "
+              "yaw for fx, pitch for fy, any rotation for cx and cy", 0.0, 10.0),
+    ParamSpec("min_change", 0.001, "Proposals closer than this (relative to fx) to the published K are held",
+              0.0, 1.0),
+    ParamSpec("aggregate_rounds", 5, "Rounds whose estimates are combined (median) into the candidate", 1, 100),
+    ParamSpec("holdout_every", 4, "Every n-th triplet is held out of training for the A/B test", 2, 100),
+    ParamSpec("holdout_triplets", 8, "Most recent held-out triplets the A/B test uses", 1, 100),
+    ParamSpec("keyframes_per_round", 2, "New keyframes between rounds (replay schedule; the node runs rounds as "
+              "fast as it can)", 1, 1000),
+    ParamSpec("idle_rounds", 5, "Rounds still run on an unchanged buffer once new keyframes stop", 0, 10000),
+    ParamSpec("camera_name", "camera", "camera_name written into the calibration file", read_only=True),
+    ParamSpec("depth_backend", "torch", "Frozen depth: torch (the checkpoint's depth net) or onnx (onnxruntime "
+              "export of it, see `selfcal export`)", choices=("torch", "onnx"), read_only=True),
+    ParamSpec("onnx_depth_path", "", "depth.onnx for depth_backend onnx; empty = depth.onnx next to the checkpoint",
+              read_only=True),
+    ParamSpec("threads", 1, "torch intra-op threads for the fine-tuning (small tensors gain little from more; "
+              "1 avoids OpenMP spin-waits stealing CPU from the rest of the vehicle stack); 0 = torch's default",
+              0, 256, read_only=True),
     ParamSpec("diagnostics_period_s", 1.0, "Period of /diagnostics messages", 0.05, 60.0),
     ParamSpec("queue_size", 8, "Most decoded frames waiting for the worker (older ones are dropped)", 1, 1000),
     ParamSpec("seed", 0, "Random seed of the fine-tuning", 0, 2**31 - 1, read_only=True),

@@ -10,6 +10,9 @@ from pathlib import Path
 
 import pytest
 
+# OpenMP threads spin while they wait; on a busy 2-core machine that made a fine-tuning round 20x slower.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 REPO = Path(__file__).resolve().parents[1]
 SHARED_KITTI = REPO.parent / "shared" / "data" / "kitti_raw_2011_09_26_sfnd78"
 BIN = Path(sys.executable).parent

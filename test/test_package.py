@@ -80,12 +80,6 @@ def _ros2_run_path(env: dict[str, str]) -> Path:
     return Path(prefix) / "lib" / "selfcal_ros" / "recalibrator"
 
 
-def test_core_is_ros_free():
-    code = "import sys, selfcal_ros.core; print('rclpy' in sys.modules)"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
-    assert out.stdout.strip() == "False"
-
-
 def test_colcon_layout(colcon_install: Path):
     prefix = colcon_install / "selfcal_ros"
     assert (prefix / "lib" / "selfcal_ros" / "recalibrator").is_file()

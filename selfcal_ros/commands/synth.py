@@ -16,11 +16,22 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "stationary: no motion; mixed: segments of all three (default: turns)")
     p.add_argument("--frames", type=int, default=40, help="number of frames at 10 Hz (default 40)")
     p.add_argument("--seed", type=int, default=0, help="scene, texture and motion seed (default 0)")
-    p.add_argument("--width", type=int, default=640, help="image width (default 640)")
-    p.add_argument("--height", type=int, default=192, help="image height (default 192)")
+    p.add_argument("--width", type=int, default=None, help="image width (default 640)")
+    p.add_argument("--height", type=int, default=None, help="image height (default 192; 480 for fisheye models)")
+    p.add_argument("--camera-model", choices=("pinhole", "ucm", "eucm", "ds"), default="pinhole",
+                   help="pinhole, or a fisheye: ucm (unified), eucm (extended unified), ds (double sphere); a "
+                   "fisheye bag's camera_info is 'equidistant' (Kannala-Brandt K, D fitted to the model) and its "
+                   "depth (--format kitti) is the range along the ray (default pinhole)")
     for name in ("fx", "fy", "cx", "cy"):
         p.add_argument(f"--{name}", type=float, default=None,
-                       help=f"true {name} in pixels (default: KITTI's P_rect_02 scaled to the size)")
+                       help=f"true {name} in pixels (default: KITTI's P_rect_02 scaled to the size; fisheye: the "
+                       "--fov lens spanning the image width, centred)")
+    p.add_argument("--alpha", type=float, default=None,
+                   help="fisheye alpha (ucm/eucm/ds; defaults 0.65 / 0.62 / 0.6)")
+    p.add_argument("--beta", type=float, default=None, help="eucm beta (default 1.05)")
+    p.add_argument("--xi", type=float, default=None, help="ds xi (default -0.2)")
+    p.add_argument("--fov", type=float, default=190.0, metavar="DEG",
+                   help="fisheye lens field of view: black outside its image circle (default 190)")
     p.add_argument("--pitch-roll", type=float, default=0.3, metavar="DEG",
                    help="suspension pitch and roll rate in deg/frame for turns; 0 = yaw only (default 0.3)")
     p.add_argument("--nominal-error", type=float, default=0.0, metavar="E",
@@ -38,13 +49,24 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from selfcal_ros.data.bags import write_sequence_bag
-    from selfcal_ros.data.camerainfo import camera_info_dict
     from selfcal_ros.data.synthetic import FRAME_ID, SyntheticRenderer, SyntheticSequence, write_kitti
     from selfcal_ros.errors import UserError
 
+    fisheye = args.camera_model != "pinhole"
+    width = args.width if args.width is not None else 640
+    height = args.height if args.height is not None else (480 if fisheye else 192)
+    if not fisheye:
+        for name in ("alpha", "beta", "xi"):
+            if getattr(args, name) is not None:
+                raise UserError(f"--{name} needs a fisheye --camera-model (ucm, eucm or ds)")
+    if args.beta is not None and args.camera_model != "eucm":
+        raise UserError("--beta is a parameter of --camera-model eucm only")
+    if args.xi is not None and args.camera_model != "ds":
+        raise UserError("--xi is a parameter of --camera-model ds only")
     try:
-        r = SyntheticRenderer(args.motion, args.frames, args.seed, args.width, args.height, args.fx, args.fy,
-                              args.cx, args.cy, args.pitch_roll, args.nominal_error)
+        r = SyntheticRenderer(args.motion, args.frames, args.seed, width, height, args.fx, args.fy,
+                              args.cx, args.cy, args.pitch_roll, args.nominal_error, args.camera_model,
+                              args.alpha, args.beta, args.xi, args.fov)
     except ValueError as e:
         raise UserError(str(e)) from None
     bar = tqdm(total=len(r), desc="synth", unit="frame", leave=False, disable=None)   # bar on a terminal only
@@ -53,9 +75,8 @@ def run(args: argparse.Namespace) -> int:
             for stamp, image, _ in r.frames():
                 yield stamp, image
                 bar.update()
-        out = write_sequence_bag(args.out, frames(), camera_info_dict(r.K_nominal, r.width, r.height, FRAME_ID),
-                                 camera_info_dict(r.K, r.width, r.height, FRAME_ID), storage=args.storage,
-                                 encoding="rgb8", frame_id=FRAME_ID, overwrite=args.overwrite)
+        out = write_sequence_bag(args.out, frames(), r.camera_info(nominal=True), r.camera_info(nominal=False),
+                                 storage=args.storage, encoding="rgb8", frame_id=FRAME_ID, overwrite=args.overwrite)
     else:
         images = np.empty((len(r), r.height, r.width, 3), np.uint8)
         depth = np.empty((len(r), r.height, r.width), np.float32)
@@ -63,13 +84,14 @@ def run(args: argparse.Namespace) -> int:
             images[i], depth[i] = r.render(i)
             bar.update()
         seq = SyntheticSequence(images, depth, r.poses, r.K, r.K_nominal, r.stamps_ns / 1e9, r.motion,
-                                list(r.labels), r.stamps_ns)
+                                list(r.labels), r.stamps_ns, r.camera_model, r.valid, r.camera, r.camera_nominal)
         try:
             out = write_kitti(seq, Path(args.out), drive=args.seed % 10000)
         except OSError as e:
             raise UserError(f"cannot write {args.out}: {e}") from None
     bar.close()
     K = r.K
-    print(f"wrote {out}: {len(r)} frames {r.width}x{r.height}, motion {r.motion}, "
-          f"true fx={K[0, 0]:.4f} fy={K[1, 1]:.4f} cx={K[0, 2]:.4f} cy={K[1, 2]:.4f}")
+    shape = "".join(f" {k}={v:.4f}" for k, v in list(r.camera.as_dict().items())[4:]) if fisheye else ""
+    print(f"wrote {out}: {len(r)} frames {r.width}x{r.height}, motion {r.motion}, camera {r.camera_model}, "
+          f"true fx={K[0, 0]:.4f} fy={K[1, 1]:.4f} cx={K[0, 2]:.4f} cy={K[1, 2]:.4f}{shape}")
     return 0

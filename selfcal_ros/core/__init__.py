@@ -5,4 +5,7 @@ geometry.py  backproject, transform, project, axis-angle <-> R, view synthesis (
 losses.py    SSIM, photometric, min-reprojection + auto-mask, edge-aware smoothness
 networks/    ResnetEncoder (torchvision keys), DepthDecoder, PoseDecoder, IntrinsicNet
 model.py     ModelConfig, SelfCalModel (the three nets, the loss over triplets, checkpoints)
+fisheye.py   UCM, EUCM, Double Sphere (learnable, registered with camera.py) and Kannala-Brandt camera models
+fisheye_fit.py     Levenberg-Marquardt fits between models (equidistant K, D <-> native) over the valid FoV
+fisheye_camera.py  FisheyeCamera: native fisheye intrinsics as plain data, equidistant CameraInfo both ways
 """

@@ -30,6 +30,9 @@ class CameraModel(ABC):
 
     name: str = ""
     param_names: tuple[str, ...] = ()
+    # What unproject's rays pair with: "z" (rays with z = 1, times z-depth) or "range" (unit rays, times the
+    # distance from the optical centre; fisheye models, which see beyond 90 degrees where z <= 0).
+    depth_kind: str = "z"
 
     @abstractmethod
     def project(self, points: torch.Tensor, params: torch.Tensor, eps: float = 1e-3) -> tuple[torch.Tensor, torch.Tensor]:
@@ -90,6 +93,8 @@ CAMERA_MODELS: dict[str, type[CameraModel]] = {"pinhole": PinholeModel}
 
 def get_camera_model(name: str) -> CameraModel:
     """The camera model registered as `name` (UserError for an unknown one)."""
+    import selfcal_ros.core.fisheye  # noqa: F401  (registers ucm, eucm, ds; imported late: it imports this module)
+
     if name not in CAMERA_MODELS:
         raise UserError(f"unknown camera model {name!r} (known: {', '.join(sorted(CAMERA_MODELS))})")
     return CAMERA_MODELS[name]()

@@ -158,14 +158,24 @@ def warp(src: torch.Tensor, depth_tgt: torch.Tensor, T_src_tgt: torch.Tensor, K:
 
 
 def warp_model(src: torch.Tensor, depth_tgt: torch.Tensor, T_src_tgt: torch.Tensor, model: CameraModel,
-               params: torch.Tensor, padding_mode: str = "border") -> tuple[torch.Tensor, torch.Tensor]:
-    """`warp` for any CameraModel: params (B, P) in the model's order. Same shapes as `warp`."""
+               params: torch.Tensor, padding_mode: str = "border",
+               src_valid: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """`warp` for any CameraModel: params (B, P) in the model's order. Same shapes as `warp`.
+
+    depth_tgt is what the model's rays pair with (model.depth_kind: z-depth, or range for fisheye models).
+    src_valid (B or 1, 1, H, W) bool: the source's usable pixels (a fisheye's image circle); samples that touch
+    anything outside it are invalid."""
     b, _, h, w = src.shape
     pix = pixel_grid(h, w, depth_tgt.dtype, depth_tgt.device).expand(b, 2, h * w)
     X = model.unproject(pix, params) * depth_tgt.reshape(b, 1, h * w)
     pix_src, valid = model.project(transform(T_src_tgt, X), params)
     valid = valid & model.in_image(pix_src, w, h)
-    return sample(src, pix_src, padding_mode), valid.reshape(b, 1, h, w)
+    valid = valid.reshape(b, 1, h, w)
+    if src_valid is not None:
+        # Bilinear taps must all lie inside: > 0.999 of the sampled mask (zeros outside the image).
+        inside = sample(src_valid.to(src.dtype).expand(b, 1, h, w), pix_src.detach(), "zeros") > 0.999
+        valid = valid & inside
+    return sample(src, pix_src, padding_mode), valid
 
 
 def pinhole_params(K: torch.Tensor) -> torch.Tensor:

@@ -11,8 +11,9 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from selfcal_ros.core.camera import PinholeCamera, atomic_write_bytes
-from selfcal_ros.core.geometry import disp_to_depth, pose_from_axisangle_translation, warp
+from selfcal_ros.core.camera import PinholeCamera, atomic_write_bytes, get_camera_model
+from selfcal_ros.core.fisheye_camera import FisheyeCamera
+from selfcal_ros.core.geometry import disp_to_depth, pose_from_axisangle_translation, warp, warp_model
 from selfcal_ros.core.losses import min_reprojection, photometric, smoothness, smoothness_weight
 from selfcal_ros.core.networks import DepthDecoder, IntrinsicNet, PoseDecoder, ResnetEncoder
 from selfcal_ros.errors import UserError
@@ -44,6 +45,7 @@ class ModelConfig:
             raise UserError(f"model resolution must be positive, got {self.width}x{self.height}")
         if not self.scales or any(s not in (0, 1, 2, 3) for s in self.scales) or 0 not in self.scales:
             raise UserError(f"scales must be a subset of (0, 1, 2, 3) containing 0, got {self.scales}")
+        get_camera_model(self.camera_model)  # UserError naming the known models (pinhole, ucm, eucm, ds)
 
 
 class DepthNet(nn.Module):
@@ -80,9 +82,12 @@ class SelfCalModel(nn.Module):
                "K": (B, 3, 3), ("warped", f, s): (B, 3, H, W), ("valid", f, s): (B, 1, H, W) bool,
                "automask": (B, 1, H, W) bool at scale 0} for f in (-1, +1).
     depth= holds the depth fixed (precomputed/frozen, scale 0 only); pose= {-1: T, +1: T} holds T_src_tgt fixed.
+    Fisheye camera models (config.camera_model ucm | eucm | ds): depth is the RANGE along the unit ray (what the
+    model's unproject pairs with), the warp goes through the model, and pixels outside the lens' image circle
+    (IntrinsicNet.lens_mask) neither vote as targets nor are sampled from sources; outputs add "params" (B, P).
     """
 
-    def __init__(self, config: ModelConfig, nominal: PinholeCamera | None = None,
+    def __init__(self, config: ModelConfig, nominal: PinholeCamera | FisheyeCamera | None = None,
                  encoder_weights: str | None = None) -> None:
         super().__init__()
         self.config = config
@@ -109,8 +114,8 @@ class SelfCalModel(nn.Module):
             return self.pose_net(torch.cat([tgt, src], 1))
         return self.pose_net(torch.cat([src, tgt], 1), invert=True)
 
-    def camera(self) -> PinholeCamera:
-        """Current intrinsics at (config.width, config.height)."""
+    def camera(self) -> PinholeCamera | FisheyeCamera:
+        """Current intrinsics at (config.width, config.height) (a FisheyeCamera for ucm / eucm / ds)."""
         return self.intrinsics.camera()
 
     def parameter_groups(self, lr: float, lr_intrinsics: float) -> list[dict]:
@@ -154,6 +159,11 @@ class SelfCalModel(nn.Module):
 
         K = self.intrinsics().to(frames.dtype).expand(b, 3, 3)
         out["K"] = K
+        lens = self.intrinsics.lens_mask()          # None for pinhole
+        if lens is not None:
+            params = self.intrinsics.values().to(frames.dtype)[None].expand(b, -1)
+            out["params"] = params
+            lens = lens.to(frames.device)
         identity = [photometric(sources[f], tgt) for f in SOURCE_FRAMES] if cfg.automask else None
 
         photo_total = frames.new_zeros(())
@@ -161,11 +171,18 @@ class SelfCalModel(nn.Module):
         for s in scales:
             rep, valid = [], []
             for f in SOURCE_FRAMES:
-                warped, ok = warp(sources[f], out[("depth", s)], out[("pose", f)], K)
+                if lens is None:
+                    warped, ok = warp(sources[f], out[("depth", s)], out[("pose", f)], K)
+                else:
+                    warped, ok = warp_model(sources[f], out[("depth", s)], out[("pose", f)], self.intrinsics.model,
+                                            params, src_valid=lens)
+                    ok = ok & lens
                 out[("warped", f, s)], out[("valid", f, s)] = warped, ok
                 rep.append(photometric(warped, tgt))
                 valid.append(ok)
             loss_map, automask, weight = min_reprojection(rep, identity, valid if cfg.mask_invalid else None)
+            if lens is not None:
+                weight = weight * lens.to(weight.dtype)   # the black outside the image circle never votes
             if s == 0:
                 out["automask"] = automask
             photo_total = photo_total + (loss_map * weight).sum() / weight.sum().clamp(min=1.0)
@@ -195,7 +212,7 @@ class SelfCalModel(nn.Module):
         cam = self.camera()
         ckpt = {"format": CHECKPOINT_FORMAT, "config": cfg,
                 "camera": {"model": self.config.camera_model, "width": cam.width, "height": cam.height,
-                           **cam.as_dict()},
+                           **cam.as_dict(), **({"fov_deg": cam.fov_deg} if isinstance(cam, FisheyeCamera) else {})},
                 "state_dict": sd, "extra": extra}
         buf = io.BytesIO()
         torch.save(ckpt, buf)
@@ -223,6 +240,9 @@ class SelfCalModel(nn.Module):
         except RuntimeError as e:
             raise UserError(f"{path}: checkpoint weights do not fit the model ({str(e).splitlines()[0]})") from None
         model.extra = ckpt.get("extra", {})
+        fov = (ckpt.get("camera") or {}).get("fov_deg")
+        if model.intrinsics.fisheye and isinstance(fov, (int, float)):
+            model.intrinsics.fov_deg = float(fov)        # the lens' field of view is not a weight: restore it
         if expect is not None:
             model.config = ModelConfig(**asdict(expect))
             model.intrinsics.set_aspect_tie(expect.aspect_tie)

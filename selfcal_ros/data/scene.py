@@ -26,6 +26,7 @@ from selfcal_ros.data.texture import TILE, TextureAtlas, facade_texture, paving_
     road_texture, sky_texture
 
 BACKDROP_M = 90.0                       # range of the far backdrop: the largest depth any pixel can have
+SKY_RANGE_M = 1000.0                    # wide (fisheye) cameras: range reported for the backdrop (see render)
 CELL_M = 0.5                            # facade look-up resolution along the street
 FACADE_X = (9.5, 11.5, 14.0, 18.0)      # lateral distance of the facade setbacks; the last is the back row
 ROAD_HALF_WIDTH = 7.0                   # road |x| < 7 m, sidewalk beyond
@@ -171,14 +172,21 @@ class StreetRenderer:
     _BOX_SHADE = np.array([[0.8, 0.95], [1.05, 0.6], [0.88, 0.7]], np.float32)   # [axis][face normal -/+]
 
     def __init__(self, layout: StreetLayout, K: np.ndarray, width: int, height: int, lod_bias: float = 0.5,
-                 rays: np.ndarray | None = None, project: Callable[[np.ndarray], np.ndarray] | None = None):
+                 rays: np.ndarray | None = None, project: Callable[[np.ndarray], np.ndarray] | None = None,
+                 wide: bool = False):
         # rays / project: another camera model's unprojection (3, H, W) and projection ((3, N) -> (2, N));
         # default pinhole from K. Bounding rectangles of boxes use `project`, so it must be conservative.
+        # wide=True (fisheye): rays are unit vectors that may point sideways or backwards, so depth is the range
+        # (t |ray|) rather than z, and boxes are found by a cone test on the rays instead of by projection.
         self.layout, self.K, self.width, self.height = layout, np.asarray(K, np.float64), width, height
         self.rays = pixel_rays(self.K, width, height) if rays is None else np.asarray(rays, np.float32)
         self.project = project or (lambda X: project_points(self.K, X))
-        self.ray_z = self.rays[2].copy()
-        self.log_pix_angle = np.log2(_pixel_angle(self.rays))
+        self.wide = bool(wide)
+        self.ray_z = (np.linalg.norm(self.rays, axis=0) if self.wide else self.rays[2]).astype(np.float32)
+        pix_angle = _pixel_angle(self.rays)
+        self.log_pix_angle = np.log2(pix_angle)
+        if self.wide:
+            self._unit_rays = (self.rays / np.linalg.norm(self.rays, axis=0, keepdims=True)).reshape(3, -1)
         self.lod_bias = lod_bias
         # Per-surface colour x fixed sun shading: [sky, road, paving, buildings..., boxes x 3 axes x 2 facings].
         L = layout
@@ -210,7 +218,13 @@ class StreetRenderer:
         box_axis = np.zeros(H * W, np.int8)
         self._boxes(d, o, R, t.reshape(H, W), surf.reshape(H, W), box_id.reshape(H, W), box_axis.reshape(H, W))
 
-        depth = (t * self.ray_z.ravel()).reshape(H, W)           # ray length along z: z-depth for any model
+        # z-depth for z = 1 rays (pinhole); the range for wide cameras (ray_z holds |ray| there).
+        depth = t * self.ray_z.ravel()
+        if self.wide:
+            # The backdrop is textured by direction, i.e. it is at infinity: a fisheye sees a lot of it sideways,
+            # where a 90 m depth would misplace it by ~0.6 deg per metre of travel, so it reports SKY_RANGE_M.
+            depth[surf == S_SKY] = SKY_RANGE_M
+        depth = depth.reshape(H, W)
         image = self._shade(dx, dy, dz, dnorm, ox, oy, oz, t, surf, box_id, box_axis, time_s)
         return image, depth.astype(np.float32)
 
@@ -244,6 +258,9 @@ class StreetRenderer:
         Rt = R.T.astype(np.float64)
         centers = 0.5 * (L.box_min + L.box_max)
         cz = (centers - o) @ Rt.T
+        if self.wide:
+            self._boxes_hit(d, o, t, surf, box_id, box_axis, *self._cone_rects(cz, L))
+            return
         near = np.flatnonzero((cz[:, 2] > -6.0) & (np.linalg.norm(cz, axis=1) < BACKDROP_M + 5))
         if near.size == 0:
             return
@@ -268,6 +285,39 @@ class StreetRenderer:
         lim = np.array([W, W, H, H], np.float64)
         r0 = np.clip(np.floor(rects - 1), 0, lim).astype(int)
         r1 = np.clip(np.ceil(rects + 2), 0, lim).astype(int)
+        self._boxes_hit(d, o, t, surf, box_id, box_axis, near, r0, r1)
+
+    def _cone_rects(self, cz: np.ndarray, L: StreetLayout) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Wide cameras: pixel rectangles of each box's bounding cone (conservative for any camera model).
+
+        cz (M, 3) box centres in the camera frame -> (near (K,) box indices, r0 (K, 4), r1 (K, 4)) as in _boxes."""
+        H, W = self.height, self.width
+        dist = np.linalg.norm(cz, axis=1)
+        near = np.flatnonzero(dist < BACKDROP_M + 5)
+        radius = 0.5 * np.linalg.norm(L.box_max[near] - L.box_min[near], axis=1)
+        dist = dist[near]
+        # Half-angle of the cone around the sphere enclosing the box (a hair wider for float32 rounding);
+        # a camera inside that sphere may see the box anywhere.
+        half = np.arcsin(np.clip(radius / np.maximum(dist, 1e-9), 0, 1)) + 1e-3
+        cos_lim = np.where(dist <= radius, -2.0, np.cos(np.minimum(half, np.pi))).astype(np.float32)
+        dirs = (cz[near] / np.maximum(dist, 1e-9)[:, None]).astype(np.float32)
+        r0 = np.zeros((near.size, 4), int)
+        r1 = np.zeros((near.size, 4), int)
+        for k in range(0, near.size, 8):                 # chunks: 8 boxes x H x W booleans at a time
+            hit = (dirs[k:k + 8] @ self._unit_rays).reshape(-1, H, W) >= cos_lim[k:k + 8, None, None]
+            rows, cols = hit.any(axis=2), hit.any(axis=1)
+            some = np.flatnonzero(rows.any(axis=1))
+            j = k + some
+            r0[j, 0] = cols[some].argmax(axis=1)
+            r1[j, 1] = W - cols[some, ::-1].argmax(axis=1)
+            r0[j, 2] = rows[some].argmax(axis=1)
+            r1[j, 3] = H - rows[some, ::-1].argmax(axis=1)
+        return near, r0, r1
+
+    def _boxes_hit(self, d, o, t, surf, box_id, box_axis, near: np.ndarray, r0: np.ndarray, r1: np.ndarray) -> None:
+        """Slab tests of boxes near[j] against the rays in the pixel rectangles
+        [r0[j, 0], r1[j, 1]) x [r0[j, 2], r1[j, 3]); updates t, surf, box_id, box_axis in place."""
+        L = self.layout
         for j in np.flatnonzero((r1[:, 1] > r0[:, 0]) & (r1[:, 3] > r0[:, 2])):
             m = near[j]
             u0, u1, v0, v1 = r0[j, 0], r1[j, 1], r0[j, 2], r1[j, 3]
@@ -354,7 +404,10 @@ class StreetRenderer:
         # Footprint: range x pixel angle, stretched by 1/sqrt(cos) (geometric mean of the two footprint axes).
         lod = (np.log2(rng_m / texel[tex]) + self.log_pix_angle.ravel()
                - 0.5 * np.log2(np.maximum(cos_inc, 1e-4)) + self.lod_bias)
-        rgb = L.atlas.sample(tex.reshape(H, W), u.reshape(H, W), v.reshape(H, W), lod.reshape(H, W).astype(np.float32))
+        # Wide cameras get centred mip levels: their level of detail varies strongly across the image and between
+        # frames, and the uncentred levels' half-texel shifts biased the principal point by ~0.5 px.
+        rgb = L.atlas.sample(tex.reshape(H, W), u.reshape(H, W), v.reshape(H, W), lod.reshape(H, W).astype(np.float32),
+                             centred=self.wide)
         ph = L.light_phase
         # Mild lighting drift: +-6 % global gain over ~12 s, +-2 % colour balance.
         gain = 1.0 + 0.06 * np.sin(2 * np.pi * time_s / 12.0 + ph[0])

@@ -193,10 +193,18 @@ class TextureAtlas:
                     y += s + _PAD
         return cls(image, x0, y0, size, np.asarray(texel, np.float32))
 
-    def _lookup(self, k: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """Bilinear samples at level-0 texel coords (u, v) of block k = texture * levels + level, (H, W, 3) uint8."""
+    def _lookup(self, k: np.ndarray, u: np.ndarray, v: np.ndarray, centred: bool = False) -> np.ndarray:
+        """Bilinear samples at level-0 texel coords (u, v) of block k = texture * levels + level, (H, W, 3) uint8.
+
+        centred=True aligns texel centres across levels: level-l texel j averages level-0 texels 2^l j ..
+        2^l (j + 1) - 1, so its centre is at level-0 coordinate 2^l (j + 0.5) - 0.5, not 2^l j. Without it each
+        level is shifted by (2^l - 1) / 2 level-0 texels (up to ~half a pixel on screen), which moves textures
+        as the level of detail changes between frames."""
         scale, s, inv_s = self._scale[k], self._size[k], self._inv_size[k]
-        us, vs = u * scale, v * scale
+        if centred:
+            us, vs = (u + 0.5) * scale - 0.5, (v + 0.5) * scale - 0.5
+        else:
+            us, vs = u * scale, v * scale
         # Wrap into the tile; floor-based because np.mod is several times slower for floats.
         mx = self._x0[k] + (us - np.floor(us * inv_s) * s)
         my = self._y0[k] + (vs - np.floor(vs * inv_s) * s)
@@ -208,15 +216,17 @@ class TextureAtlas:
         self._inv_size = (1.0 / self._size).astype(np.float32)
         self._scale = np.tile(np.exp2(-np.arange(self.levels, dtype=np.float32)), len(self.x0))
 
-    def sample(self, tex: np.ndarray, u: np.ndarray, v: np.ndarray, lod: np.ndarray) -> np.ndarray:
+    def sample(self, tex: np.ndarray, u: np.ndarray, v: np.ndarray, lod: np.ndarray,
+               centred: bool = False) -> np.ndarray:
         """Trilinear texture samples.
 
         tex: (H, W) int32 texture index; u, v: (H, W) float32 level-0 texel coordinates (wrapped, so any value);
-        lod: (H, W) float32 log2 of the pixel footprint in level-0 texels. Returns (H, W, 3) uint8."""
+        lod: (H, W) float32 log2 of the pixel footprint in level-0 texels; centred: see _lookup (False keeps the
+        original pinhole sequences byte for byte). Returns (H, W, 3) uint8."""
         lod = np.clip(lod, 0.0, self.levels - 1.0)
         lo = np.minimum(lod.astype(np.int32), self.levels - 2)
         frac = (lod - lo).astype(np.float32)
         k = tex * self.levels + lo
-        a = self._lookup(k, u, v)
-        b = self._lookup(k + 1, u, v)
+        a = self._lookup(k, u, v, centred)
+        b = self._lookup(k + 1, u, v, centred)
         return cv2.blendLinear(a, b, 1.0 - frac, frac)

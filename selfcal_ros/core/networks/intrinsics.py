@@ -2,6 +2,11 @@
 
 value = sigmoid(p) * scale + offset; pinhole scales are fx, fy <- H + W, cx <- W, cy <- H (offset 0), so p = 0
 gives the image centre and f = (H + W) / 2. A nominal K initialises p = logit((v - offset) / scale).
+
+Fisheye models (ucm, eucm, ds; core/fisheye.py) add their shape parameters with bounds that keep the model valid
+(UCM alpha in (0, 0.8), EUCM alpha in (0, 1) and beta in (0.01, 4.01), DS xi in (-1, 1) and alpha in (0, 1)); the
+nominal is then a FisheyeCamera (FisheyeCamera.from_camera_info converts an `equidistant` camera_info), and
+without one the shape starts at FisheyeCamera's typical lens.
 """
 from __future__ import annotations
 
@@ -12,7 +17,12 @@ import torch
 import torch.nn as nn
 
 from selfcal_ros.core.camera import PinholeCamera, get_camera_model
+from selfcal_ros.core.fisheye import ray_angle
+from selfcal_ros.core.fisheye_camera import DEFAULT_FOV_DEG, DEFAULT_SHAPE, FisheyeCamera
 from selfcal_ros.errors import UserError
+
+
+LENS_MARGIN = 0.04  # fraction of the half field of view that a derived lens mask stays inside
 
 
 def _logit(x: float) -> float:
@@ -27,15 +37,28 @@ class IntrinsicNet(nn.Module):
     fy / fx (the raw fy parameter is then unused); `frozen` names parameters that get no gradient.
     """
 
-    def __init__(self, width: int, height: int, camera_model: str = "pinhole", nominal: PinholeCamera | None = None,
+    def __init__(self, width: int, height: int, camera_model: str = "pinhole",
+                 nominal: PinholeCamera | FisheyeCamera | None = None,
                  aspect_tie: bool = False, frozen: Iterable[str] = ()) -> None:
         super().__init__()
         self.width, self.height = int(width), int(height)
         self.model = get_camera_model(camera_model)
         self.camera_model = camera_model
         self.names = self.model.param_names
+        self.fisheye = camera_model != "pinhole"
+        if nominal is not None and self.fisheye != isinstance(nominal, FisheyeCamera) or \
+                (self.fisheye and nominal is not None and nominal.model != camera_model):
+            got = getattr(nominal, "model", "pinhole")
+            raise UserError(f"a {camera_model} IntrinsicNet needs a {camera_model} nominal camera, got {got}")
+        # The lens' field of view (fisheye): where its image circle ends; not learned.
+        self.fov_deg = float(getattr(nominal, "fov_deg", DEFAULT_FOV_DEG))
+        self._lens: torch.Tensor | None = None
         bounds = self.model.param_bounds(self.width, self.height)
         init = nominal.scaled(self.width, self.height).as_dict() if nominal is not None else None
+        if init is None and self.fisheye:
+            init_shape = DEFAULT_SHAPE[camera_model]      # a typical lens rather than the middle of the bounds
+        else:
+            init_shape = {}
         scale, offset, raw = [], [], []
         for name in self.names:
             s, o = bounds[name]
@@ -43,7 +66,12 @@ class IntrinsicNet(nn.Module):
                 s = max(s, 2.0 * init[name])  # long lenses: keep the nominal focal length inside the sigmoid range
             scale.append(s)
             offset.append(o)
-            raw.append(0.0 if init is None else _logit((init[name] - o) / s))
+            if init is not None:
+                raw.append(_logit((init[name] - o) / s))
+            elif name in init_shape:
+                raw.append(_logit((init_shape[name] - o) / s))
+            else:
+                raw.append(0.0)
         self.register_buffer("scale", torch.tensor(scale, dtype=torch.float64))
         self.register_buffer("offset", torch.tensor(offset, dtype=torch.float64))
         aspect = 1.0 if init is None else init["fy"] / init["fx"]
@@ -95,12 +123,51 @@ class IntrinsicNet(nn.Module):
         zero, one = torch.zeros_like(fx), torch.ones_like(fx)
         return torch.stack([fx, zero, cx, zero, fy, cy, zero, zero, one]).view(3, 3)
 
-    def camera(self) -> PinholeCamera:
+    def camera(self) -> PinholeCamera | FisheyeCamera:
+        """The current intrinsics at (width, height): a PinholeCamera, or a FisheyeCamera for ucm / eucm / ds."""
+        if self.fisheye:
+            values = [float(v) for v in self.values().detach().double()]
+            # A saturated sigmoid can land exactly on an open bound (float32): step just inside it.
+            for i, name in enumerate(self.names[4:], start=4):
+                lo, hi = self.model.shape_domain[name]
+                values[i] = min(max(values[i], lo + 1e-6), hi - 1e-6)
+            return FisheyeCamera(self.camera_model, self.width, self.height, tuple(values), self.fov_deg)
         fx, fy, cx, cy = (float(v) for v in self.values()[:4].detach())
         return PinholeCamera(self.width, self.height, fx, fy, cx, cy)
 
-    def set_camera(self, cam: PinholeCamera) -> None:
+    def lens_mask(self) -> torch.Tensor | None:
+        """(1, 1, H, W) bool: pixels inside the fisheye's image circle; None for pinhole (every pixel).
+
+        The circle is physical: it does not move while the intrinsics are learned (a mask that followed the
+        estimate would let the loss shrink it to drop hard pixels). So it is computed once, from the parameters
+        at first use (the nominal, or a loaded checkpoint's), LENS_MARGIN inside it, until set_camera() or
+        set_lens_mask() replaces it."""
+        if not self.fisheye:
+            return None
+        if self._lens is None:
+            p = self.values().detach().double()[None]
+            v, u = torch.meshgrid(torch.arange(self.height, dtype=torch.float64),
+                                  torch.arange(self.width, dtype=torch.float64), indexing="ij")
+            pix = torch.stack([u.reshape(-1), v.reshape(-1)])[None]
+            rays = self.model.unproject(pix, p)
+            ok = self.model.unproject_valid(pix, p) & self.model.project(rays, p)[1]
+            # 4 % inside the model's circle: a nominal a few % off must not let the black border vote.
+            ok = ok & (ray_angle(rays) <= math.radians(self.fov_deg) / 2 * (1 - LENS_MARGIN))
+            self._lens = ok.reshape(1, 1, self.height, self.width).to(self.scale.device)
+        return self._lens
+
+    def set_lens_mask(self, mask: torch.Tensor | None) -> None:
+        """Use this (H, W) or (1, 1, H, W) bool image circle (e.g. measured from the images); None: recompute."""
+        self._lens = None if mask is None else mask.reshape(1, 1, self.height, self.width).bool()
+
+    def set_camera(self, cam: PinholeCamera | FisheyeCamera) -> None:
         """Set the parameters from a camera (scaled to this net's resolution)."""
+        if self.fisheye != isinstance(cam, FisheyeCamera) or getattr(cam, "model", "pinhole") != self.camera_model:
+            got = getattr(cam, "model", "pinhole")
+            raise UserError(f"cannot set a {self.camera_model} IntrinsicNet from a {got} camera")
+        if self.fisheye:
+            self.fov_deg = float(cam.fov_deg)
+            self._lens = None
         d = cam.scaled(self.width, self.height).as_dict()
         with torch.no_grad():
             for i, n in enumerate(self.names):

@@ -1,0 +1,171 @@
+"""Fisheye vs pinhole: step time, render time, K-only recovery accuracy and equidistant fit residual per model.
+
+    .venv/bin/python bench/bench_fisheye.py [--quick] [--out bench/results/fisheye.json]
+
+- render_ms: synthetic frame render time per camera model at --render-size (fisheye renders through unit rays and
+  a cone test for boxes; pinhole through the z = 1 rays and projected rectangles).
+- kstep_ms: one K-only step (SelfCalModel forward + backward with true depth and pose given, so the networks do
+  not run): the part of a training step that the camera model changes.
+- full_step_ms: one full training step (depth + pose nets, forward + backward) at a small size, pinhole vs ds.
+- accuracy: K-only LBFGS recovery per model on a synthetic `turns` sequence (true depth = range for fisheye, true
+  pose, the image circle measured from the frames by lens_mask_from_images), from a nominal off by --error in fx, fy (+1 / -1 px in cx, cy, +-0.02 in the shape parameters): final
+  error in fx %, cx / cy px and each shape parameter %.
+- equidistant_fit: RMS residual (px) of the Kannala-Brandt fit of each default 190 degree camera over its valid
+  field of view, and of converting that fit back to the native model.
+The machine is shared: the load average is recorded; compare times only within one run.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def _median_ms(fn, reps: int) -> float:
+    fn()                                                    # warm-up
+    times = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return round(float(np.median(times)) * 1e3, 2)
+
+
+def _triplets(seq, targets: list[int]):
+    img = torch.from_numpy(seq.images).permute(0, 3, 1, 2).float() / 255
+    frames = torch.stack([img[[t - 1, t, t + 1]] for t in targets])
+    depth = torch.from_numpy(seq.depth[targets])[:, None]
+    pose = {f: torch.from_numpy(np.stack([seq.relative_pose(t, t + f) for t in targets])).float() for f in (-1, 1)}
+    return frames, depth, pose
+
+
+def _nominal(seq, error: float):
+    from selfcal_ros.core.camera import PinholeCamera
+    from selfcal_ros.core.fisheye_camera import FisheyeCamera
+
+    if seq.camera_model == "pinhole":
+        K = seq.K
+        return PinholeCamera(seq.width, seq.height, K[0, 0] * (1 + error), K[1, 1] * (1 + error), K[0, 2] + 1,
+                             K[1, 2] - 1)
+    c = seq.camera
+    shape = [v + (0.02 if i == 0 else -0.02) for i, v in enumerate(c.params[4:])]
+    return FisheyeCamera(c.model, c.width, c.height,
+                         (c.fx * (1 + error), c.fy * (1 + error), c.cx + 1, c.cy - 1, *shape), c.fov_deg)
+
+
+def k_only(seq, error: float, max_iter: int) -> dict:
+    from selfcal_ros.core.model import ModelConfig, SelfCalModel
+
+    cfg = ModelConfig(camera_model=seq.camera_model, width=seq.width, height=seq.height, scales=(0,),
+                      automask=False)
+    model = SelfCalModel(cfg, _nominal(seq, error))
+    if seq.camera_model != "pinhole":
+        # The image circle measured from the frames (as a deployment would), not derived from the off nominal.
+        from selfcal_ros.core.fisheye_camera import lens_mask_from_images
+        model.intrinsics.set_lens_mask(lens_mask_from_images(seq.images))
+    frames, depth, pose = _triplets(seq, list(range(1, len(seq.images) - 1)))
+    opt = torch.optim.LBFGS(model.intrinsics.trainable_parameters(), lr=1.0, max_iter=max_iter,
+                            line_search_fn="strong_wolfe", tolerance_change=1e-12)
+    evals = [0]
+
+    def closure():
+        evals[0] += 1
+        opt.zero_grad()
+        loss = model(frames, depth=depth, pose=pose)[0]["loss"]
+        loss.backward()
+        return loss
+
+    t = time.perf_counter()
+    opt.step(closure)
+    wall = time.perf_counter() - t
+    got = model.camera().as_dict()
+    true = seq.camera.as_dict() if seq.camera is not None else {"fx": seq.K[0, 0], "fy": seq.K[1, 1],
+                                                                  "cx": seq.K[0, 2], "cy": seq.K[1, 2]}
+    res = {"fx_pct": round(100 * (got["fx"] / true["fx"] - 1), 3), "cx_px": round(got["cx"] - true["cx"], 3),
+           "cy_px": round(got["cy"] - true["cy"], 3), "evals": evals[0], "wall_s": round(wall, 1)}
+    for k in list(true)[4:]:
+        res[f"{k}_pct"] = round(100 * (got[k] / true[k] - 1), 3)
+    return res
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="fewer repetitions, one error level")
+    p.add_argument("--size", default="256x192", help="K-only / accuracy resolution WxH (default 256x192)")
+    p.add_argument("--render-size", default="320x240")
+    p.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "fisheye.json"))
+    args = p.parse_args(argv)
+    torch.set_num_threads(2)
+    torch.manual_seed(0)
+    from selfcal_ros.core.fisheye_camera import FisheyeCamera
+    from selfcal_ros.core.model import ModelConfig, SelfCalModel
+    from selfcal_ros.data.synthetic import SyntheticRenderer, generate
+
+    W, H = (int(x) for x in args.size.split("x"))
+    RW, RH = (int(x) for x in args.render_size.split("x"))
+    models = ("pinhole", "ucm", "eucm", "ds")
+    reps = 3 if args.quick else 7
+    load0 = os.getloadavg()
+    out: dict = {"benchmark": "fisheye camera models vs pinhole",
+                 "command": " ".join([".venv/bin/python bench/bench_fisheye.py",
+                                      *(argv if argv is not None else sys.argv[1:])]),
+                 "size": args.size, "render_size": args.render_size,
+                 "render_ms": {}, "kstep_ms": {}, "full_step_ms": {}, "accuracy": {}, "equidistant_fit": {}}
+
+    for m in models:
+        r = SyntheticRenderer("turns", 8, 0, RW, RH, camera_model=m)
+        out["render_ms"][m] = _median_ms(lambda: r.render(3), reps)
+
+    seqs = {m: generate("turns", frames=5, seed=1, width=W, height=H, camera_model=m) for m in models}
+    for m in models:
+        seq = seqs[m]
+        cfg = ModelConfig(camera_model=m, width=W, height=H, scales=(0,), automask=False)
+        model = SelfCalModel(cfg, _nominal(seq, 0.0))
+        frames, depth, pose = _triplets(seq, [1, 2, 3])
+
+        def kstep() -> None:
+            model.zero_grad()
+            model(frames, depth=depth, pose=pose)[0]["loss"].backward()
+        out["kstep_ms"][m] = _median_ms(kstep, reps)
+
+    for m in ("pinhole", "ds"):
+        seq = generate("turns", frames=3, seed=1, width=128, height=128, camera_model=m)
+        model = SelfCalModel(ModelConfig(camera_model=m, width=128, height=128), _nominal(seq, 0.0))
+        frames, _, _ = _triplets(seq, [1])
+
+        def full() -> None:
+            model.zero_grad()
+            model(frames)[0]["loss"].backward()
+        out["full_step_ms"][m] = _median_ms(full, max(2, reps // 2))
+    out["full_step_size"] = "128x128, batch 1, ResNet-18"
+
+    for err in ((0.02,) if args.quick else (0.02, 0.05)):
+        out["accuracy"][f"nominal_error_{err}"] = {m: k_only(seqs[m], err, 40) for m in models}
+
+    for m in models[1:]:
+        cam = FisheyeCamera.default(m, 640, 480)
+        info, rms = cam.camera_info_and_residual()
+        back = FisheyeCamera.from_camera_info(info, m)
+        rel = max(abs(a / b - 1) for a, b in zip(back.params, cam.params) if b)
+        out["equidistant_fit"][m] = {"size": "640x480", "fov_deg": cam.fov_deg, "params": cam.as_dict(),
+                                     "kb_rms_px": float(f"{rms:.3g}"), "back_rms_px": float(f"{back.fit_rms_px:.3g}"),
+                                     "back_max_param_rel_err": float(f"{rel:.3g}")}
+    out["machine"] = {"logical_cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+                      "python": platform.python_version(), "torch": torch.__version__,
+                      "load_average_start": [round(x, 2) for x in load0],
+                      "load_average_end": [round(x, 2) for x in os.getloadavg()]}
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(out, indent=2) + "\n")
+    print(json.dumps(out, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

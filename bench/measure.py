@@ -1,0 +1,89 @@
+"""Run one command in a child process and measure it the same way for every method: wall time and peak RSS.
+
+Peak RSS is the kernel's ru_maxrss of that one process (`os.wait4`), so every method is measured like for like.
+Why a launcher in between: Linux records the *old* address space's high-water mark into ru_maxrss at execve, and a
+forked child's old address space is a copy of the parent's. Spawned straight from the harness (hundreds of MB
+after decoding frames), every child would report at least the harness's size. So a tiny launcher (python -S,
+~10 MB) is started first; it posix_spawns the real command and reports that grandchild's rusage.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+
+# The launcher: spawn argv[2:], wait for it, write {"returncode", "maxrss_kib"} to argv[1], exit with its code.
+_LAUNCHER = (
+    "import os, sys\n"
+    "pid = os.posix_spawnp(sys.argv[2], sys.argv[2:], os.environ)\n"
+    "_, status, ru = os.wait4(pid, 0)\n"
+    "code = os.waitstatus_to_exitcode(status)\n"
+    "with open(sys.argv[1], 'w') as f:\n"
+    "    f.write('{\"returncode\": %d, \"maxrss_kib\": %d}' % (code, ru.ru_maxrss))\n"
+    "sys.exit(code if code >= 0 else 128 - code)\n"
+)
+
+
+@dataclass
+class Measured:
+    cmd: list[str]
+    returncode: int         # -9 when killed by the timeout
+    timed_out: bool
+    wall_s: float
+    peak_rss_mb: float      # the command's ru_maxrss (Linux reports KiB); NaN when it was killed
+    stdout: str
+    stderr: str
+
+    def tail(self, n: int = 800) -> str:
+        """The last `n` characters of stderr (else stdout): enough to say why a run failed."""
+        text = (self.stderr.strip() or self.stdout.strip())
+        return text[-n:]
+
+
+def run_measured(cmd: list[str], timeout_s: float, log_dir: Path, env: dict[str, str] | None = None,
+                 cwd: str | Path | None = None) -> Measured:
+    """Run `cmd`, wait for it with `os.wait4` (to get its rusage), kill its process group after `timeout_s`.
+
+    stdout/stderr go to files in `log_dir` rather than pipes: a chatty child can then never block on a full pipe
+    while we sit in wait4.
+    """
+    log_dir.mkdir(parents=True, exist_ok=True)
+    out_path, err_path = log_dir / "stdout.txt", log_dir / "stderr.txt"
+    usage_path = log_dir / "rusage.json"
+    usage_path.unlink(missing_ok=True)
+    timed_out = threading.Event()
+    launcher = [sys.executable, "-S", "-c", _LAUNCHER, str(usage_path), *[str(c) for c in cmd]]
+    with open(out_path, "wb") as out, open(err_path, "wb") as err:
+        t0 = time.perf_counter()
+        # Own session so the timeout can end the launcher and the command (same process group), and nothing else.
+        proc = subprocess.Popen(launcher, stdout=out, stderr=err, env=env, cwd=cwd, start_new_session=True)
+
+        def _kill() -> None:
+            timed_out.set()
+            try:
+                os.killpg(proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+
+        timer = threading.Timer(timeout_s, _kill)
+        timer.start()
+        try:
+            _, status, _ = os.wait4(proc.pid, 0)
+        finally:
+            timer.cancel()
+        wall = time.perf_counter() - t0
+    proc.returncode = os.waitstatus_to_exitcode(status)  # tell Popen it is reaped, so it does not wait again
+    returncode, peak_kib = proc.returncode, float("nan")
+    if usage_path.is_file():  # absent when the command was killed (timeout) or could not be started
+        rec = json.loads(usage_path.read_text())
+        returncode, peak_kib = rec["returncode"], float(rec["maxrss_kib"])
+    return Measured(cmd=[str(c) for c in cmd], returncode=returncode, timed_out=timed_out.is_set(),
+                    wall_s=wall, peak_rss_mb=peak_kib / 1024.0,
+                    stdout=out_path.read_text(errors="replace"), stderr=err_path.read_text(errors="replace"))

@@ -1,0 +1,148 @@
+"""Keyframe selection by measured image motion, and the bounded buffer of (t-1, t, t+1) keyframe triplets.
+
+Torch-free except for the tensors the buffer stores; no ROS.
+"""
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+
+# Below this many tracked corners the flow median is meaningless (sky, blank wall): fall back to a pixel difference.
+_MIN_TRACKS = 12
+_MIN_MEAN_ABS_DIFF = 1.5  # grey levels; fallback motion threshold
+
+
+def image_motion(prev_grey: np.ndarray, grey: np.ndarray) -> float:
+    """Median sparse optical-flow magnitude (px) from prev_grey to grey, both (h, w) uint8.
+
+    Returns NaN when too few corners can be tracked."""
+    pts = cv2.goodFeaturesToTrack(prev_grey, maxCorners=150, qualityLevel=0.01, minDistance=4, blockSize=5)
+    if pts is None or len(pts) < _MIN_TRACKS:
+        return float("nan")
+    nxt, status, _ = cv2.calcOpticalFlowPyrLK(prev_grey, grey, pts, None, winSize=(15, 15), maxLevel=2)
+    ok = status.reshape(-1) == 1
+    if ok.sum() < _MIN_TRACKS:
+        return float("nan")
+    return float(np.median(np.linalg.norm((nxt - pts).reshape(-1, 2)[ok], axis=1)))
+
+
+def rotation_rates(prev_grey: np.ndarray, grey: np.ndarray, K: np.ndarray) -> tuple[float, float] | None:
+    """(|pitch|, |yaw|) in degrees between two (h, w) uint8 frames from the essential matrix of tracked corners,
+    K (3, 3) at that size; None when it cannot be estimated. An image-geometry cross-check of the pose net's
+    rotation: a pose net that hallucinates yaw on straight driving must not make fx look observable."""
+    pts = cv2.goodFeaturesToTrack(prev_grey, maxCorners=200, qualityLevel=0.01, minDistance=4, blockSize=5)
+    if pts is None or len(pts) < 20:
+        return None
+    nxt, status, _ = cv2.calcOpticalFlowPyrLK(prev_grey, grey, pts, None, winSize=(15, 15), maxLevel=2)
+    ok = status.reshape(-1) == 1
+    a, b = pts.reshape(-1, 2)[ok], nxt.reshape(-1, 2)[ok]
+    if len(a) < 20:
+        return None
+    E, inl = cv2.findEssentialMat(a, b, K, method=cv2.RANSAC, prob=0.999, threshold=1.0)
+    if E is None or E.shape != (3, 3):
+        return None
+    _, R, _, _ = cv2.recoverPose(E, a, b, K, mask=inl)
+    rvec = cv2.Rodrigues(R)[0].reshape(3)
+    return float(abs(np.degrees(rvec[0]))), float(abs(np.degrees(rvec[1])))
+
+
+class KeyframeSelector:
+    """Keeps a frame when it moved at least `min_motion_px` (net-size pixels) from the last keyframe.
+
+    Comparing with the last *kept* frame (not the previous one) lets slow motion accumulate into a keyframe."""
+
+    def __init__(self, min_motion_px: float) -> None:
+        self.min_motion_px = min_motion_px
+        self._last: np.ndarray | None = None
+
+    def reset(self) -> None:
+        self._last = None
+
+    def offer(self, grey: np.ndarray) -> tuple[bool, float]:
+        """grey (h, w) uint8 at the net size -> (keep as keyframe?, measured motion px; NaN = untrackable)."""
+        if self._last is None or self._last.shape != grey.shape:
+            self._last = grey
+            return True, float("nan")
+        motion = image_motion(self._last, grey)
+        if np.isnan(motion):
+            keep = float(np.mean(cv2.absdiff(self._last, grey))) >= _MIN_MEAN_ABS_DIFF
+        else:
+            keep = motion >= self.min_motion_px
+        if keep:
+            self._last = grey
+        return keep, motion
+
+
+@dataclass(eq=False)
+class Keyframe:
+    index: int
+    stamp: float
+    image: Any            # (3, h, w) float32 torch tensor in [0, 1] at the net size
+    depth: Any = None     # (1, h, w) known z-depth (sensor / ground truth), else None
+    pose: Any = None      # (4, 4) known T_world_cam, else None
+    geo_rot: tuple[float, float] | None = None   # (|pitch|, |yaw|) deg from the previous keyframe, image geometry
+
+
+@dataclass(eq=False)
+class Triplet:
+    id: int
+    frames: tuple[Keyframe, Keyframe, Keyframe]   # (t-1, t, t+1); the target is frames[1]
+    held_out: bool
+    depth: Any = None     # (1, h, w) cached frozen depth of the target, filled once by the calibrator
+    cache: dict = field(default_factory=dict)
+
+    @property
+    def stamp(self) -> float:
+        return self.frames[1].stamp
+
+
+class TripletBuffer:
+    """The most recent `capacity` triplets of consecutive keyframes whose gaps are all <= `max_gap_s`.
+
+    Every `holdout_every`-th triplet is held out of training and only used by the gate's A/B test, so the test
+    scores K on frames the fine-tuning never saw."""
+
+    def __init__(self, capacity: int, max_gap_s: float, holdout_every: int = 4) -> None:
+        self.capacity, self.max_gap_s, self.holdout_every = capacity, max_gap_s, holdout_every
+        self.triplets: deque[Triplet] = deque()
+        self._chain: list[Keyframe] = []
+        self._next_id = 0
+        self.gaps = 0   # chains broken by a time gap
+
+    def clear(self) -> None:
+        self.triplets.clear()
+        self._chain = []
+
+    def break_chain(self) -> None:
+        """The next keyframe starts a new chain (no triplet spans the break)."""
+        self._chain = []
+
+    def push(self, kf: Keyframe) -> Triplet | None:
+        """Append a keyframe; returns the triplet it completes, if any."""
+        if self._chain and kf.stamp - self._chain[-1].stamp > self.max_gap_s:
+            self.gaps += 1
+            self._chain = []
+        self._chain = (self._chain + [kf])[-3:]
+        if len(self._chain) < 3:
+            return None
+        held = self.holdout_every > 0 and self._next_id % self.holdout_every == self.holdout_every - 1
+        t = Triplet(self._next_id, (self._chain[0], self._chain[1], self._chain[2]), held)
+        self._next_id += 1
+        self.triplets.append(t)
+        while len(self.triplets) > self.capacity:
+            self.triplets.popleft()
+        return t
+
+    def train(self) -> list[Triplet]:
+        return [t for t in self.triplets if not t.held_out]
+
+    def held_out(self, n: int) -> list[Triplet]:
+        """The `n` most recent held-out triplets, oldest first."""
+        return [t for t in self.triplets if t.held_out][-n:]
+
+    def __len__(self) -> int:
+        return len(self.triplets)

@@ -1,0 +1,156 @@
+"""A tiny ROS 2 client for the node tests, run as its own process (so it gets the test's ROS_DOMAIN_ID):
+
+  ros_helper.py listen OUT.json SECONDS [--info W H FX FY CX CY]   record calibrated CameraInfo + diagnostics
+  ros_helper.py call reset|save                                     call ~/reset or ~/save (std_srvs/Trigger)
+  ros_helper.py set W H FX FY CX CY                                 call set_camera_info
+  ros_helper.py param NAME INT                                      set an int parameter of /recalibrator
+  ros_helper.py feed                                                a scripted stream of bad input (see `feed`)
+
+`listen` rewrites OUT.json after every message (the test polls it) and optionally keeps publishing a nominal
+/camera/camera_info at 5 Hz.
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import CameraInfo
+from sensor_msgs.srv import SetCameraInfo
+from std_srvs.srv import Trigger
+
+
+def info_msg(w: int, h: int, fx: float, fy: float, cx: float, cy: float) -> CameraInfo:
+    m = CameraInfo(width=w, height=h, distortion_model="plumb_bob")
+    m.d = [0.01, -0.02, 0.0, 0.0, 0.0]
+    m.k = [fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0]
+    m.r = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+    m.p = [fx, 0.0, cx, 0.0, 0.0, fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0]
+    m.header.frame_id = "cam"
+    return m
+
+
+def listen(node, out: str, seconds: float, nominal: list[float] | None) -> None:
+    record = {"infos": [], "diagnostics": {}}
+
+    def dump():
+        tmp = out + ".tmp"
+        with open(tmp, "w") as f:
+            json.dump(record, f)
+        os.replace(tmp, out)
+
+    def on_info(m: CameraInfo):
+        record["infos"].append({"width": m.width, "height": m.height, "k": list(m.k), "p": list(m.p),
+                                "d": list(m.d), "frame_id": m.header.frame_id,
+                                "stamp": m.header.stamp.sec + m.header.stamp.nanosec * 1e-9})
+        dump()
+
+    def on_diag(m: DiagnosticArray):
+        for s in m.status:
+            if "recalibrator" in s.name:
+                record["diagnostics"] = {"message": s.message, "level": int.from_bytes(s.level, "little")
+                                         if isinstance(s.level, bytes) else int(s.level),
+                                         **{kv.key: kv.value for kv in s.values}}
+                dump()
+
+    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    node.create_subscription(CameraInfo, "/camera/camera_info_calibrated", on_info, latched)
+    node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 10)
+    if nominal:
+        pub = node.create_publisher(CameraInfo, "/camera/camera_info", 10)
+        w, h, *k = nominal
+        node.create_timer(0.2, lambda: pub.publish(info_msg(int(w), int(h), *k)))
+    dump()
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        rclpy.spin_once(node, timeout_sec=0.1)
+
+
+def call(node, srv_type, name: str, request) -> None:
+    client = node.create_client(srv_type, name)
+    if not client.wait_for_service(timeout_sec=30):
+        print(json.dumps({"error": f"service {name} not available"}))
+        return
+    future = client.call_async(request)
+    rclpy.spin_until_future_complete(node, future, timeout_sec=60)
+    res = future.result()
+    print(json.dumps({"success": res.success, "message": getattr(res, "message", getattr(res, "status_message", ""))}))
+
+
+def feed(node) -> None:
+    """Bad input, in order: a NaN nominal, a valid nominal, a yuv422 image, 640x192 frames, 320x96 frames,
+    a timestamp going backwards; each published a few times so best-effort delivery cannot lose all."""
+    import numpy as np
+    from rclpy.qos import qos_profile_sensor_data
+    from sensor_msgs.msg import Image
+
+    info_pub = node.create_publisher(CameraInfo, "/camera/camera_info", qos_profile_sensor_data)
+    img_pub = node.create_publisher(Image, "/camera/image_raw", qos_profile_sensor_data)
+    deadline = time.monotonic() + 30
+    while (img_pub.get_subscription_count() == 0 or info_pub.get_subscription_count() == 0) \
+            and time.monotonic() < deadline:
+        rclpy.spin_once(node, timeout_sec=0.1)
+    rng = np.random.default_rng(0)
+
+    def image(w: int, h: int, t: float, encoding: str = "rgb8") -> Image:
+        m = Image(width=w, height=h, encoding=encoding, step=w * 3)
+        m.data = rng.integers(0, 255, (h, w, 3), dtype=np.uint8).tobytes()
+        m.header.frame_id = "cam"
+        m.header.stamp.sec, m.header.stamp.nanosec = int(t), int((t % 1) * 1e9)
+        return m
+
+    def send(pub, msg, n: int = 3):
+        for _ in range(n):
+            pub.publish(msg)
+            time.sleep(0.05)
+
+    send(info_pub, info_msg(640, 192, float("nan"), 400.0, 320.0, 96.0))
+    send(info_pub, info_msg(640, 192, 400.0, 400.0, 320.0, 96.0))
+    time.sleep(0.5)
+    send(img_pub, image(640, 192, 1.0, "yuv422"))
+    for i in range(4):
+        send(img_pub, image(640, 192, 2.0 + 0.1 * i), 1)
+    time.sleep(1.0)
+    for i in range(4):
+        send(img_pub, image(320, 96, 3.0 + 0.1 * i), 1)
+    time.sleep(1.0)
+    send(img_pub, image(320, 96, 0.5))   # repeats of one stamp are ignored by the node, so 3 sends are safe
+    time.sleep(1.0)                      # let best-effort delivery finish before this process exits
+    print(json.dumps({"done": True}))
+
+
+def main() -> None:
+    rclpy.init()
+    node = rclpy.create_node("test_helper")
+    cmd = sys.argv[1]
+    if cmd == "listen":
+        nominal = [float(x) for x in sys.argv[5:11]] if len(sys.argv) > 4 and sys.argv[4] == "--info" else None
+        listen(node, sys.argv[2], float(sys.argv[3]), nominal)
+    elif cmd == "call":
+        call(node, Trigger, f"/recalibrator/{sys.argv[2]}", Trigger.Request())
+    elif cmd == "param":
+        from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+        from rcl_interfaces.srv import SetParameters
+
+        client = node.create_client(SetParameters, "/recalibrator/set_parameters")
+        client.wait_for_service(timeout_sec=30)
+        value = ParameterValue(type=ParameterType.PARAMETER_INTEGER, integer_value=int(sys.argv[3]))
+        future = client.call_async(SetParameters.Request(parameters=[Parameter(name=sys.argv[2], value=value)]))
+        rclpy.spin_until_future_complete(node, future, timeout_sec=60)
+        r = future.result().results[0]
+        print(json.dumps({"success": r.successful, "message": r.reason}))
+    elif cmd == "feed":
+        feed(node)
+    elif cmd == "set":
+        w, h, *k = [float(x) for x in sys.argv[2:8]]
+        call(node, SetCameraInfo, "/set_camera_info", SetCameraInfo.Request(camera_info=info_msg(int(w), int(h), *k)))
+    node.destroy_node()
+    rclpy.shutdown()
+
+
+if __name__ == "__main__":
+    main()

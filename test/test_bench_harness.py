@@ -1,0 +1,144 @@
+"""Smoke test of the benchmark harness (bench/compare.py, bench/colmap.py): a tiny synthetic sequence, both methods.
+
+The full benchmark is not a test; this checks that the one command produces well-formed per-method results, that
+COLMAP calibrates an easy sequence with finite numbers, and that `selfcal replay` is really exercised (with a
+small untrained checkpoint and a few steps, so the test does not depend on the bundled model or take minutes).
+"""
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "bench"))
+
+METHOD_KEYS = {"ran", "produced_calibration", "error", "reason"}
+
+
+def test_run_measured_reports_the_childs_peak_rss(tmp_path: Path) -> None:
+    from measure import run_measured
+
+    code = "import numpy as np; a = np.ones(40_000_000); print(a.sum())"  # ~305 MiB touched
+    m = run_measured([sys.executable, "-c", code], timeout_s=60, log_dir=tmp_path)
+    assert m.returncode == 0, m.stderr
+    assert m.stdout.strip() == "40000000.0"
+    assert 250 < m.peak_rss_mb < 2000
+    assert m.wall_s > 0 and not m.timed_out
+
+
+def test_run_measured_kills_on_timeout(tmp_path: Path) -> None:
+    from measure import run_measured
+
+    m = run_measured([sys.executable, "-c", "import time; time.sleep(30)"], timeout_s=0.5, log_dir=tmp_path)
+    assert m.timed_out and m.returncode != 0
+    assert m.wall_s < 10
+
+
+def test_colmap_pixel_convention_and_error_sign() -> None:
+    from colmap import from_colmap, k_error, to_colmap
+
+    k = {"fx": 400.0, "fy": 390.0, "cx": 319.5, "cy": 95.25}
+    assert to_colmap(k) == [400.0, 390.0, 320.0, 95.75]  # COLMAP's pixel centres are at +0.5
+    assert from_colmap(to_colmap(k)) == k
+    e = k_error({"fx": 440.0, "fy": 351.0, "cx": 320.5, "cy": 90.25}, k)
+    assert e == pytest.approx({"fx_pct": 10.0, "fy_pct": -10.0, "cx_px": 1.0, "cy_px": -5.0})
+    assert k_error({"fx": math.nan, "fy": 1.0, "cx": 1.0, "cy": 1.0}, k) is None
+
+
+def test_compare_smoke_both_methods(tmp_path: Path) -> None:
+    import torch
+
+    from compare import replay_available
+    from selfcal_ros.core.model import ModelConfig, SelfCalModel
+
+    torch.manual_seed(0)
+    ckpt = tmp_path / "tiny.pt"
+    SelfCalModel(ModelConfig(width=320, height=96)).save_checkpoint(ckpt)
+    params = tmp_path / "tiny.yaml"
+    params.write_text("recalibrator:\n  ros__parameters:\n    device: cpu\n    steps_per_round: 2\n"
+                      "    keyframes_per_round: 3\n    idle_rounds: 0\n")
+    out, md = tmp_path / "compare.json", tmp_path / "BENCHMARKS.md"
+    cmd = [sys.executable, str(REPO / "bench" / "compare.py"), "--quick", "--only", "synth-turns-s0",
+           "--frames", "10", "--max-features", "1024", "--no-diagnose", "--budget", "0", "--timeout", "120",
+           "--out", str(out), "--benchmarks-md", str(md), "--workdir", str(tmp_path / "work"),
+           "--replay-args", f"--params {params} --model {ckpt}"]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=180, cwd=REPO)
+    assert p.returncode == 0, p.stderr[-2000:]
+
+    doc = json.loads(out.read_text())
+    assert {"date", "command", "cpu", "pycolmap", "torch"} <= set(doc["meta"])
+    (row,) = doc["datasets"]
+    assert row["name"] == "synth-turns-s0-640x192" and row["frames"] == 10 and not row["skipped"]
+    assert row["nominal_error"]["fx_pct"] == pytest.approx(10.0, abs=1e-6) or \
+        row["nominal_error"]["fx_pct"] == pytest.approx(-10.0, abs=1e-6)
+    for name in ("colmap", "selfcal"):
+        assert METHOD_KEYS <= set(row["methods"][name]), name
+
+    cm = row["methods"]["colmap"]
+    assert cm["ran"] and cm["produced_calibration"], cm.get("reason")
+    assert all(math.isfinite(cm[k]) for k in ("fx", "fy", "cx", "cy", "reproj_px", "wall_s", "peak_rss_mb"))
+    assert cm["registered"] >= 3 and cm["reproj_px"] > 0 and cm["peak_rss_mb"] > 10
+    assert abs(cm["error"]["fx_pct"]) < 25  # an easy sequence: well inside the 10 % start's neighbourhood
+
+    sc = row["methods"]["selfcal"]
+    if replay_available() is None:  # replay exists: it must really have run and been scored
+        assert sc["ran"] and sc["returncode"] == 0, sc.get("reason")
+        assert sc["steps"] > 0 and sc["frames"] == 10
+        assert all(math.isfinite(sc["final"][k]) for k in ("fx", "fy", "cx", "cy"))
+        assert set(sc["error"]) == {"fx_pct", "fy_pct", "cx_px", "cy_px"}
+        assert sc["wall_s"] > 0 and sc["peak_rss_mb"] > 10
+    else:
+        assert not sc["ran"] and "replay" in sc["reason"]
+
+    text = md.read_text()
+    assert "selfcal vs COLMAP" in text and "synth-turns-s0-640x192" in text and "| colmap |" in text
+
+
+def test_summary_and_report_from_a_results_document(tmp_path: Path) -> None:
+    import compare
+    import report
+
+    ok = {"ran": True, "returncode": 0, "produced_calibration": True, "wall_s": 10.0, "peak_rss_mb": 100.0,
+          "error": {"fx_pct": -2.0, "fy_pct": 1.0, "cx_px": 3.0, "cy_px": -1.0}, "registered": 30, "images": 30}
+    held = {"ran": True, "returncode": 0, "produced_calibration": False, "wall_s": 20.0, "peak_rss_mb": 500.0,
+            "error": {"fx_pct": 10.0, "fy_pct": -10.0, "cx_px": -31.0, "cy_px": 9.0}, "steps": 140, "rounds": 14,
+            "accepted": 0, "reason": "no accepted calibration (hold: unstable)"}
+    failed = {"ran": True, "returncode": 2, "produced_calibration": False, "wall_s": 3.0, "peak_rss_mb": 90.0,
+              "error": None, "reason": "selfcal replay failed (exit 2: no model)"}
+    rows = [{"name": f"synth-turns-s{i}-640x192", "kind": "synth", "motion": "turns", "seed": i, "width": 640,
+             "height": 192, "frames": 30, "skipped": None, "nominal_error": ok["error"],
+             "methods": {"colmap": dict(ok), "selfcal": dict(held if i else failed)}} for i in range(3)]
+    rows.append({"name": "kitti-x", "kind": "kitti", "motion": "drive", "seed": 0, "width": 1, "height": 1,
+                 "frames": 0, "skipped": "shared KITTI frames not found", "methods": {}})
+    summ = compare.summarise(rows)
+    assert summ["colmap"]["runs"] == 3 and summ["colmap"]["calibrations"] == 3
+    assert summ["colmap"]["median_abs_fx_pct"] == pytest.approx(2.0)
+    # A held run counts as a run without a calibration; a failed run is counted apart, never averaged in.
+    sc = summ["selfcal"]
+    assert (sc["runs"], sc["failed"], sc["calibrations"]) == (2, 1, 0)
+    assert sc["median_abs_fx_pct"] is None and sc["median_wall_s"] == 20.0
+
+    results = tmp_path / "results"
+    results.mkdir()
+    (results / "compare.json").write_text(json.dumps({"meta": {"date": "d", "command": "c", "cores": 2},
+                                                      "datasets": rows, "summary": summ}))
+    (results / "train.json").write_text(json.dumps({"speed": [{"encoder": 18, "height": 96, "width": 320,
+                                                               "batch": 2, "images_per_s": 0.27}]}))
+    text = report.render(results)
+    assert "| synth-turns-s1-640x192 | selfcal | no | +10.00 |" in text
+    assert "skipped" in text and "shared KITTI frames not found" in text
+    assert "training throughput" in text and "0.27 images/s" in text
+    assert "bench/results/node.json` not present" in text
+
+
+def test_budget_stops_handing_out_time() -> None:
+    from compare import Budget
+
+    assert Budget(0).timeout(300) == 300            # 0 = unbounded
+    assert Budget(100).timeout(300) <= 100
+    assert Budget(5, floor_s=15).timeout(300) is None

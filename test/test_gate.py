@@ -1,0 +1,94 @@
+"""ConfidenceGate: each of its four rules can hold a candidate, every decision has a reason, confidence in [0, 1]."""
+from __future__ import annotations
+
+import pytest
+
+from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.gate import ConfidenceGate, GateConfig, observability
+
+NOMINAL = PinholeCamera(640, 192, 420.0, 420.0, 320.0, 96.0)
+GOOD = PinholeCamera(640, 192, 370.0, 370.0, 314.0, 88.0)
+TURN = {"yaw": 0.7, "pitch": 0.25}
+
+
+def lower_for(cam_good: PinholeCamera):
+    """A loss that is lowest at cam_good (the A/B test's stand-in)."""
+    return lambda cam: 0.02 + abs(cam.fx - cam_good.fx) / 1000 + abs(cam.cx - cam_good.cx) / 1000
+
+
+def decide_n(gate: ConfidenceGate, cands, published=NOMINAL, excitation=TURN, loss=None):
+    loss = loss or lower_for(GOOD)
+    return [gate.decide(c, published, excitation, loss) for c in cands]
+
+
+def test_accepts_stable_better_observable_candidate():
+    gate = ConfidenceGate(GateConfig(stable_rounds=3, stability_tol=0.005), NOMINAL)
+    ds = decide_n(gate, [GOOD] * 3)
+    assert [d.accepted for d in ds] == [False, False, True]
+    assert "collecting" in ds[0].reason
+    d = ds[-1]
+    assert d.camera == GOOD and "accepted" in d.reason
+    assert d.loss_candidate < d.loss_published
+    assert 0.0 < d.confidence <= 1.0
+
+
+def test_ab_test_refuses_a_candidate_that_raises_the_loss():
+    gate = ConfidenceGate(GateConfig(stable_rounds=2), NOMINAL)
+    d = decide_n(gate, [GOOD] * 2, loss=lower_for(NOMINAL))[-1]
+    assert not d.accepted and "A/B" in d.reason
+    assert d.camera == NOMINAL
+
+
+def test_unstable_candidates_are_held():
+    gate = ConfidenceGate(GateConfig(stable_rounds=3, stability_tol=0.005), NOMINAL)
+    wobble = [GOOD, PinholeCamera(640, 192, 390.0, 390.0, 314.0, 88.0), GOOD]
+    d = decide_n(gate, wobble)[-1]
+    assert not d.accepted and "unstable" in d.reason and d.spread > 0.005
+
+
+@pytest.mark.parametrize("excitation", [{"yaw": 0.0, "pitch": 0.0}, {"yaw": 0.05, "pitch": 0.02}])
+def test_no_rotation_means_nothing_is_observable(excitation):
+    gate = ConfidenceGate(GateConfig(stable_rounds=1), NOMINAL)
+    d = decide_n(gate, [GOOD], excitation=excitation)[-1]
+    assert not d.accepted and "not observable" in d.reason
+    assert d.confidence == 0.0 and d.camera == NOMINAL
+
+
+def test_unobservable_parameter_keeps_its_published_value():
+    # Yaw only, no aspect tie: fx (and cx, cy) observable, fy is not -> fy stays at the published value.
+    gate = ConfidenceGate(GateConfig(stable_rounds=1, aspect_tie=False), NOMINAL)
+    d = decide_n(gate, [GOOD], excitation={"yaw": 0.7, "pitch": 0.0})[-1]
+    assert d.accepted
+    assert d.camera.fx == GOOD.fx and d.camera.fy == NOMINAL.fy
+    assert "fy not observable, kept" in d.reason
+
+
+def test_observability_rules():
+    assert observability({"yaw": 0.5, "pitch": 0.0}, 0.2, aspect_tie=True) == \
+        {"fx": True, "fy": True, "cx": True, "cy": True}
+    assert observability({"yaw": 0.0, "pitch": 0.5}, 0.2, aspect_tie=True) == \
+        {"fx": False, "fy": True, "cx": True, "cy": True}
+    assert observability({"yaw": 0.1, "pitch": 0.1}, 0.2, aspect_tie=False) == \
+        {"fx": False, "fy": False, "cx": False, "cy": False}
+
+
+def test_implausible_candidate_is_held():
+    gate = ConfidenceGate(GateConfig(stable_rounds=1, max_deviation=0.3), NOMINAL)
+    far = PinholeCamera(640, 192, 700.0, 700.0, 320.0, 96.0)
+    d = decide_n(gate, [far], loss=lower_for(far))[-1]
+    assert not d.accepted and "implausible fx" in d.reason
+
+
+def test_tiny_change_is_not_republished():
+    gate = ConfidenceGate(GateConfig(stable_rounds=1, min_change=0.001), NOMINAL)
+    near = PinholeCamera(640, 192, 420.01, 420.01, 320.0, 96.0)
+    d = decide_n(gate, [near], loss=lower_for(near))[-1]
+    assert not d.accepted and "within" in d.reason
+
+
+def test_candidate_at_another_resolution_is_rescaled():
+    gate = ConfidenceGate(GateConfig(stable_rounds=1), NOMINAL)
+    d = decide_n(gate, [GOOD.scaled(320, 96)])[-1]
+    assert d.accepted
+    assert (d.camera.width, d.camera.height) == (640, 192)
+    assert d.camera.fx == pytest.approx(GOOD.fx) and d.camera.cx == pytest.approx(GOOD.cx)

@@ -1,0 +1,75 @@
+"""`selfcal replay` with the bundled default model: synthetic turns recalibrate a 15 % wrong nominal K; straight
+and stationary motion publish nothing but the nominal, and say why; the shared KITTI frames run through with a
+reason for every gate decision. The report follows DESIGN.md §3."""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import pytest
+
+from conftest import REPO, run_cli
+from selfcal_ros.train import default_model_path
+
+SYNTH = str(REPO / "launch_configs" / "synthetic.yaml")
+# The bundled model by default; SELFCAL_TEST_MODEL points the tests at another checkpoint (e.g. a newer training run).
+MODEL = Path(os.environ.get("SELFCAL_TEST_MODEL") or default_model_path())
+KEYS = {"frames", "steps", "wall_s", "initial", "truth", "final", "error", "published", "gate"}
+
+
+@pytest.fixture(autouse=True)
+def _needs_model():
+    if not MODEL.is_file():
+        pytest.skip(f"model not found at {MODEL}")
+
+
+def synth(tmp: Path, motion: str, frames: int, error: float = 0.15) -> Path:
+    bag = tmp / f"{motion}.mcap"
+    out = run_cli("synth", str(bag), "--motion", motion, "--frames", str(frames), "--nominal-error", str(error))
+    assert out.returncode == 0, out.stderr
+    return bag
+
+
+def replay(bag: Path, tmp: Path, *extra: str) -> dict:
+    report = tmp / f"{bag.stem}.json"
+    out = run_cli("replay", str(bag), "--report", str(report), "--plot", str(tmp / f"{bag.stem}.png"), "-q",
+                  "--device", "cpu", "--model", str(MODEL), *extra, timeout=400)
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
+    r = json.loads(report.read_text())
+    assert KEYS <= set(r)
+    assert (tmp / f"{bag.stem}.png").stat().st_size > 10_000
+    return r
+
+
+@pytest.mark.xfail(strict=True, reason="known gap (issue 6 open): the bundled model's pose net (179 CPU training steps) "
+                   "is too weak; the gate holds at the nominal. Passes with true depth+pose (test_calibrator.py)")
+def test_turns_recalibrate_a_15_percent_wrong_nominal(tmp_path):
+    r = replay(synth(tmp_path, "turns", 60), tmp_path, "--params", SYNTH)
+    assert abs(r["initial_error"]["fx_pct"]) == pytest.approx(15.0, abs=0.01)
+    e = r["error"]
+    assert abs(e["fx_pct"]) < 3.0 and abs(e["fy_pct"]) < 3.0, r["final"]
+    assert abs(e["cx_px"]) < 5.0 and abs(e["cy_px"]) < 5.0, r["final"]
+    assert any(g["accepted"] for g in r["gate"])
+    assert set(r["published"][0]) >= {"t", "fx", "fy", "cx", "cy", "confidence"}
+
+
+@pytest.mark.parametrize("motion, frames, why", [("straight", 30, "not observable"),
+                                                 ("stationary", 20, "no round ran")])
+def test_unexciting_motion_publishes_only_the_nominal(tmp_path, motion, frames, why):
+    r = replay(synth(tmp_path, motion, frames), tmp_path, "--params", SYNTH)
+    assert len(r["published"]) == 1 and r["final"] == r["initial"]
+    assert not any(g["accepted"] for g in r["gate"])
+    assert why in r["reason"]
+    assert all(g["reason"].startswith("hold") for g in r["gate"])
+
+
+def test_kitti_frames_run_through_with_a_reason_for_every_decision(tmp_path, kitti_drive):
+    bag = tmp_path / "kitti.mcap"
+    out = run_cli("kitti2bag", str(kitti_drive), str(bag))
+    assert out.returncode == 0, out.stderr
+    r = replay(bag, tmp_path, "--params", str(REPO / "launch_configs" / "kitti.yaml"))
+    assert r["frames"] == 78 and r["initial"]["fx"] == pytest.approx(721.5377, abs=0.01)
+    assert r["gate"], r["reason"]
+    assert all(isinstance(g["reason"], str) and g["reason"] for g in r["gate"])
+    assert all(0.0 <= g["confidence"] <= 1.0 for g in r["gate"])
