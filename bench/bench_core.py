@@ -27,6 +27,9 @@ from selfcal_ros.core.geometry import warp  # noqa: E402
 from selfcal_ros.core.losses import ssim  # noqa: E402
 from selfcal_ros.core.model import ModelConfig, SelfCalModel  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from measure import cpu_model  # noqa: E402
+
 
 def timed(fn, reps: int, budget_s: float) -> list[float]:
     """Run fn up to `reps` times (at least once) within about `budget_s` seconds; return the durations."""
@@ -160,14 +163,7 @@ def bench_kornia(reps: int) -> dict:
 
 
 def machine() -> dict:
-    cpu = ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_model()
     return {"cpu": cpu, "logical_cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(),
             "python": platform.python_version(), "torch": torch.__version__, "platform": platform.platform(),
             "load_average_start": os.getloadavg()}

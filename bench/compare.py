@@ -34,7 +34,7 @@ REPO = BENCH.parent
 sys.path.insert(0, str(BENCH))
 sys.path.insert(0, str(REPO))
 from colmap import KEYS, k_error, run_colmap  # noqa: E402
-from measure import run_measured  # noqa: E402
+from measure import cpu_model, run_measured  # noqa: E402
 
 RESULTS = BENCH / "results"
 BENCH_PARAMS = BENCH / "replay_bench.yaml"
@@ -213,14 +213,7 @@ def machine_info() -> dict[str, Any]:
     import pycolmap
     import torch
 
-    cpu = platform.processor()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_model() or platform.processor()
     try:
         rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
                              cwd=REPO, timeout=10).stdout.strip()

@@ -87,3 +87,14 @@ def run_measured(cmd: list[str], timeout_s: float, log_dir: Path, env: dict[str,
     return Measured(cmd=[str(c) for c in cmd], returncode=returncode, timed_out=timed_out.is_set(),
                     wall_s=wall, peak_rss_mb=peak_kib / 1024.0,
                     stdout=out_path.read_text(errors="replace"), stderr=err_path.read_text(errors="replace"))
+
+
+def cpu_model() -> str:
+    """The CPU's model name from /proc/cpuinfo ('' where there is none), for the machine line of a result."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return ""
