@@ -12,11 +12,18 @@
   error in fx %, cx / cy px and each shape parameter %.
 - equidistant_fit: RMS residual (px) of the Kannala-Brandt fit of each default 190 degree camera over its valid
   field of view, and of converting that fit back to the native model.
+- online (--online): the OnlineCalibrator that `selfcal replay` and the node run, camera_model ds, on a synthetic
+  `turns` sequence at --online-size with a 10 % wrong nominal (converted from its equidistant camera_info as the
+  node does), replay's schedule, net --online-net: with the bundled model's depth and pose, and with ground-truth
+  depth and/or pose handed to add_frame (bench/diagnose.py's ablation), and with the fisheye PnP pose start
+  switched off (the pose net's motion as the start instead): final fx error %, shape errors, accepted rounds.
+  It also times one fine-tuning round, fisheye vs pinhole, at the same net size.
 The machine is shared: the load average is recorded; compare times only within one run.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
@@ -95,13 +102,102 @@ def k_only(seq, error: float, max_iter: int) -> dict:
     return res
 
 
+def drive(params: dict, seq, gt_depth: bool, gt_pose: bool, pnp: bool = True, loaded=None) -> dict:
+    """Replay's schedule over `seq` through calibrator_from_params; true depth / pose given to add_frame when asked.
+    pnp=False: no PnP start for the per-triplet poses (the pose net's motion instead)."""
+    from unittest import mock
+
+    from selfcal_ros.core.calibrator import OnlineCalibrator, calibrator_from_params
+    from selfcal_ros.core.fisheye_camera import camera_from_info
+
+    torch.manual_seed(int(params.get("seed", 0)))
+    model = params["camera_model"]
+    nominal = camera_from_info(seq.camera_info(nominal=True), model)   # what the bag's equidistant info gives
+    cal = calibrator_from_params(params, nominal, loaded=loaded)
+    accepted, t0 = 0, time.perf_counter()
+    patch = mock.patch.object(OnlineCalibrator, "_pnp_motion", staticmethod(lambda t, solve: None)) if not pnp \
+        else contextlib.nullcontext()
+    with patch:
+        for i in range(len(seq.images)):
+            kept = cal.add_frame(float(seq.stamps[i]), seq.images[i], seq.depth[i] if gt_depth else None,
+                                 seq.poses[i] if gt_pose else None)
+            if kept and cal.ready() and cal.keyframes_since_round >= params["keyframes_per_round"]:
+                accepted += cal.run_round().accepted
+        for _ in range(params["idle_rounds"]):
+            if cal.ready():
+                accepted += cal.run_round().accepted
+    pub, true = cal.published.as_dict(), seq.camera.scaled(*cal.image_size).as_dict()
+    res = {"fx_pct": round(100 * (pub["fx"] / true["fx"] - 1), 3), "cx_px": round(pub["cx"] - true["cx"], 2),
+           "cy_px": round(pub["cy"] - true["cy"], 2), "rounds": cal.rounds, "steps": cal.steps,
+           "accepted": accepted, "wall_s": round(time.perf_counter() - t0, 1)}
+    res.update({f"{k}_abs": round(pub[k] - true[k], 4) for k in list(true)[4:]})
+    return res
+
+
+def online(args, out: dict) -> None:
+    """The `online` section: ablation of the fisheye replay path, and the round time fisheye vs pinhole."""
+    from selfcal_ros.core.calibrator import CalibratorConfig, OnlineCalibrator, load_model
+    from selfcal_ros.core.camera import PinholeCamera
+    from selfcal_ros.data.synthetic import generate
+    from selfcal_ros.params import defaults
+
+    W, H = (int(x) for x in args.online_size.split("x"))
+    NW, NH = (int(x) for x in args.online_net.split("x"))
+    params = {**defaults(), "camera_model": "ds", "device": "cpu", "net_width": NW, "net_height": NH}
+    seq = generate("turns", frames=args.online_frames, seed=0, width=W, height=H, camera_model="ds",
+                   nominal_error=0.10)
+    loaded = load_model(params)
+    runs = {"bundled model (its depth, PnP-on-rays + refined pose)": (False, False, True),
+            "bundled model, pose-net start (no PnP)": (False, False, False),
+            "true depth, PnP-on-rays + refined pose": (True, False, True),
+            "true depth, pose-net start (no PnP)": (True, False, False),
+            "true depth and pose": (True, True, True)}
+    res = {}
+    for name, (d, p, pnp) in runs.items():
+        res[name] = drive(params, seq, d, p, pnp, loaded)
+        print(name, res[name], flush=True)
+    n0 = abs(seq.camera_nominal.fx / seq.camera.fx - 1) * 100
+    out["online"] = {"size": args.online_size, "net": args.online_net, "frames": args.online_frames,
+                     "camera_model": "ds", "nominal_fx_error_pct": round(n0, 2), "model": loaded.path, "runs": res}
+
+    # One round's time, fisheye (ds) against pinhole, same net size, same frames (true depth and pose: the
+    # round itself, not the depth net), steps_per_round from the defaults.
+    times = {}
+    pin = generate("turns", frames=8, seed=0, width=W, height=H)
+    for m, s in (("pinhole", pin), ("ds", seq)):
+        cfg = CalibratorConfig(net_width=NW, net_height=NH, camera_model=m)
+        nom = PinholeCamera.from_K(s.K_nominal, W, H) if m == "pinhole" else s.camera_nominal
+        cal = OnlineCalibrator(loaded.model, nom, cfg, device="cpu")
+        for i in range(8):
+            cal.add_frame(float(s.stamps[i]), s.images[i], s.depth[i], s.poses[i])
+        cal.run_round()                                            # warm-up (caches)
+        t = time.perf_counter()
+        cal.run_round()
+        times[m] = round((time.perf_counter() - t) / cfg.steps_per_round * 1e3, 1)
+    out["online"]["round_ms_per_step"] = times
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="fewer repetitions, one error level")
     p.add_argument("--size", default="256x192", help="K-only / accuracy resolution WxH (default 256x192)")
     p.add_argument("--render-size", default="320x240")
     p.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "fisheye.json"))
+    p.add_argument("--online", action="store_true", help="also run the online-calibrator section (minutes)")
+    p.add_argument("--only-online", action="store_true", help="only the online section, merged into --out")
+    p.add_argument("--online-size", default="640x480")
+    p.add_argument("--online-net", default="256x192")
+    p.add_argument("--online-frames", type=int, default=40)
     args = p.parse_args(argv)
+    if args.only_online:
+        torch.set_num_threads(2)
+        path = Path(args.out)
+        out = json.loads(path.read_text()) if path.is_file() else {}
+        online(args, out)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(out, indent=2) + "\n")
+        print(json.dumps(out["online"], indent=2))
+        return 0
     torch.set_num_threads(2)
     torch.manual_seed(0)
     from selfcal_ros.core.fisheye_camera import FisheyeCamera
@@ -157,6 +253,8 @@ def main(argv: list[str] | None = None) -> int:
         out["equidistant_fit"][m] = {"size": "640x480", "fov_deg": cam.fov_deg, "params": cam.as_dict(),
                                      "kb_rms_px": float(f"{rms:.3g}"), "back_rms_px": float(f"{back.fit_rms_px:.3g}"),
                                      "back_max_param_rel_err": float(f"{rel:.3g}")}
+    if args.online:
+        online(args, out)
     out["machine"] = {"logical_cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(),
                       "python": platform.python_version(), "torch": torch.__version__,
                       "load_average_start": [round(x, 2) for x in load0],

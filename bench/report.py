@@ -272,6 +272,69 @@ def overview_section(results: Path, doc: dict[str, Any] | None) -> list[str]:
         table(["benchmark", "configuration", "result", "from bench/results/"], rows) + [""]
 
 
+# ---------------------------------------------------------------------------------------------- fisheye
+
+
+def fisheye_section(doc: dict[str, Any]) -> list[str]:
+    """bench/results/fisheye.json (bench/bench_fisheye.py): fisheye step time against pinhole, accuracy per model."""
+    out = ["## Fisheye camera models (UCM, EUCM, Double Sphere)", "",
+           f"From `bench/results/fisheye.json`: `{doc.get('command', 'bench/bench_fisheye.py')}`"
+           + (" (online section: `--only-online`)" if doc.get("online") else "") + ".", ""]
+    k, full = doc.get("kstep_ms") or {}, doc.get("full_step_ms") or {}
+    online = doc.get("online") or {}
+    rnd = online.get("round_ms_per_step") or {}
+    models = [m for m in ("pinhole", "ucm", "eucm", "ds") if m in k or m in rnd]
+    if models:
+        base = k.get("pinhole")
+        rows = [[m, k.get(m), f"{fmt(k[m] / base, 3)}x" if base and k.get(m) else None, full.get(m), rnd.get(m),
+                 (doc.get("render_ms") or {}).get(m)] for m in models]
+        out += ["### Step time against pinhole", "",
+                f"K-only step: loss forward + backward with true depth and pose at {doc.get('size')} (what the camera "
+                f"model changes); full training step: {doc.get('full_step_size', '—')}; online round: the "
+                f"OnlineCalibrator's time per fine-tuning step at net {online.get('net', '—')} (true depth and pose, "
+                f"so no depth net); render: one synthetic frame at {doc.get('render_size')}.", ""]
+        out += table(["camera model", "K-only step ms", "vs pinhole", "full train step ms", "online ms/step",
+                      "render ms"], rows) + [""]
+    acc = doc.get("accuracy") or {}
+    if acc:
+        rows = []
+        for level, per in acc.items():
+            for m, r in per.items():
+                shape = ", ".join(f"{n[:-4]} {fmt(v, 3)} %" for n, v in r.items() if n.endswith("_pct") and n != "fx_pct")
+                rows.append([level.replace("nominal_error_", ""), m, r.get("fx_pct"), r.get("cx_px"), r.get("cy_px"),
+                             shape or "—", r.get("evals"), r.get("wall_s")])
+        out += ["### Accuracy per model: K-only with true depth and pose", "",
+                "LBFGS on the intrinsics alone over a synthetic `turns` sequence (true range depth, true pose, image "
+                "circle measured from the frames), from a nominal off by the given fraction in fx, fy, 1 px in cx, "
+                "cy and 0.02 in each shape parameter. Errors of the result.", ""]
+        out += table(["nominal error", "model", "fx %", "cx px", "cy px", "shape", "evaluations", "wall s"], rows)
+        out += [""]
+    eq = doc.get("equidistant_fit") or {}
+    if eq:
+        rows = [[m, r.get("size"), r.get("fov_deg"), r.get("kb_rms_px"), r.get("back_rms_px"),
+                 r.get("back_max_param_rel_err")] for m, r in eq.items()]
+        out += ["### Published form: equidistant (Kannala-Brandt) fit", "",
+                "The node publishes a fisheye as `equidistant` K, D fitted over the valid field of view; residual "
+                "of that fit, and of converting it back to the native model (what a nominal equidistant "
+                "camera_info goes through).", ""]
+        out += table(["model", "size", "fov °", "fit RMS px", "back-conversion RMS px", "back max rel. param err"],
+                     rows) + [""]
+    runs = online.get("runs") or {}
+    if runs:
+        rows = [[name, r.get("fx_pct"), r.get("cx_px"), r.get("cy_px"),
+                 ", ".join(f"{n[:-4]} {fmt(v, 3)}" for n, v in r.items() if n.endswith("_abs")),
+                 f"{r.get('accepted')}/{r.get('rounds')}", r.get("wall_s")] for name, r in runs.items()]
+        out += ["### The online calibrator on a fisheye sequence (the replay path)", "",
+                f"OnlineCalibrator (camera_model {online.get('camera_model')}, replay's schedule, net "
+                f"{online.get('net')}) on a synthetic `turns` sequence at {online.get('size')}, "
+                f"{online.get('frames')} frames, nominal fx {fmt(online.get('nominal_fx_error_pct'), 3)} % off "
+                "(converted from its equidistant camera_info), with the bundled model "
+                f"(`{Path(str(online.get('model', ''))).name}`, trained on pinhole images only) or with ground "
+                "truth handed to add_frame. Final published errors (shape: absolute).", ""]
+        out += table(["depth / pose", "fx %", "cx px", "cy px", "shape", "accepted / rounds", "wall s"], rows) + [""]
+    return out
+
+
 def _load(path: Path) -> Any:
     try:
         return json.loads(path.read_text())
@@ -322,8 +385,11 @@ def render(results: Path, compare_path: Path | None = None) -> str:
             lines += [f"## {heading}", "", f"(`bench/results/{name}` unreadable: {e})"]
             continue
         lines += generic_section(other, heading, f"bench/results/{name}", command)
+    fisheye = _load(results / "fisheye.json")
+    if isinstance(fisheye, dict):
+        lines += [""] + fisheye_section(fisheye)
     # Any other benchmark's JSON (a new bench script) is shown too, so nothing in results/ goes unreported.
-    known = {n for n, _, _ in OTHER_RESULTS} | {compare_path.name}
+    known = {n for n, _, _ in OTHER_RESULTS} | {compare_path.name, "fisheye.json"}
     for path in sorted(results.glob("*.json")):
         if path.name in known or path.name.startswith("."):
             continue

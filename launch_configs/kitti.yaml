@@ -12,6 +12,10 @@ recalibrator:
     buffer_size: 64
     lr_intrinsics: 0.01
     lr_pose: 0.0001
+    pose_refine: true
+    lr_pose_refine: 0.0001
+    ab_pose_steps: 20
+    min_principal_point_fov_deg: 40.0
     min_keyframe_motion_px: 1.0
     max_time_gap_s: 0.5
     aspect_tie: true

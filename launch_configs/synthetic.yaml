@@ -1,6 +1,6 @@
 # Parameters for the project's synthetic street bags (`selfcal synth`, 640x192 at 10 Hz).
-# aspect_tie is off: the synthetic nominal K perturbs fx and fy independently (its aspect ratio itself is wrong),
-# which the tie cannot undo; the `turns` motion carries ~0.25 deg/frame of pitch, enough to observe fy.
+# The synthetic nominal K has a wrong focal length (fx and fy alike, the pixel aspect kept) and a principal point a
+# fifth as wrong (data/camerainfo.perturb_K), so the default aspect tie holds.
 recalibrator:
   ros__parameters:
     device: auto
@@ -13,9 +13,13 @@ recalibrator:
     buffer_size: 64
     lr_intrinsics: 0.01
     lr_pose: 0.0001
+    pose_refine: true
+    lr_pose_refine: 0.0001
+    ab_pose_steps: 20
+    min_principal_point_fov_deg: 40.0
     min_keyframe_motion_px: 1.0
     max_time_gap_s: 0.5
-    aspect_tie: false
+    aspect_tie: true
     min_excitation_deg: 0.2
     stable_rounds: 3
     stability_tol: 0.005

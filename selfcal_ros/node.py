@@ -1,17 +1,28 @@
 """`recalibrator`: the ROS 2 node. A thin adapter: messages <-> core, parameters, services, diagnostics.
 
 All calibration logic lives in `selfcal_ros.core.calibrator.OnlineCalibrator` (the same engine `selfcal replay`
-runs). Threads: the executor runs the callbacks (image callbacks only decode and enqueue), an ingest thread feeds
-queued frames to the calibrator (keyframe selection), a worker thread runs fine-tuning rounds.
+runs). Threads: the executor runs the callbacks (image callbacks only enqueue), an ingest thread decodes queued
+frames and feeds them to the calibrator (keyframe selection), a worker thread runs fine-tuning rounds. A watchdog
+timer restarts either thread if it dies (backoff 0.5 s doubling to 30 s) and measures executor lag.
+
+Fault policy (RELIABILITY.md has the table): whatever happens, the last good calibration stays published (latched)
+and on disk; bad input is logged in one throttled line and counted in /diagnostics; a thread fault is ERROR on
+/diagnostics until the restarted thread works again.
+
+Test hook: SELFCAL_FAILPOINTS="worker_round:N,ingest:N" makes the next N worker rounds / ingested frames raise
+(N = * for always), to exercise the fault path in a live process.
 """
 from __future__ import annotations
 
 import argparse
+import errno
 import os
+import re
 import sys
 import threading
 import time
-from collections import deque
+import traceback
+from collections import OrderedDict, deque
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +35,7 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from sensor_msgs.srv import SetCameraInfo
 from std_srvs.srv import Trigger
 
+from selfcal_ros.core.keyframes import frame_problem
 from selfcal_ros.errors import UserError
 
 NODE_NAME = "recalibrator"
@@ -31,8 +43,20 @@ IMAGE_TOPIC = "/camera/image_raw"
 COMPRESSED_TOPIC = "/camera/image_raw/compressed"
 INFO_TOPIC = "/camera/camera_info"
 CALIBRATED_TOPIC = "/camera/camera_info_calibrated"
+THREADS = ("ingest", "worker")
+WATCHDOG_PERIOD_S = 0.5
+BACKOFF_MAX_S = 30.0
+LOG_REPEAT_S = 60.0          # a repeated warning is logged again at most this often, with a count
+STATIONARY_S = 10.0          # stream seconds without a keyframe before diagnostics says "no motion"
 
 
+def parse_failpoints(text: str) -> dict[str, int]:
+    """"worker_round:2,ingest:*" -> {"worker_round": 2, "ingest": -1} (-1: always)."""
+    out: dict[str, int] = {}
+    for item in filter(None, (x.strip() for x in text.split(","))):
+        name, _, n = item.partition(":")
+        out[name] = -1 if n in ("*", "") else int(n) if n.isdigit() else 0
+    return out
 
 
 class FrameQueue:
@@ -43,7 +67,11 @@ class FrameQueue:
         self.items: deque = deque()
         self.size = size
         self.dropped = 0
+        self.peak = 0                  # high-water mark: the bench and diagnostics show the bound holds
         self.cond = threading.Condition()
+
+    def __len__(self) -> int:
+        return len(self.items)
 
     def put(self, item: Any) -> None:
         with self.cond:
@@ -51,6 +79,7 @@ class FrameQueue:
                 self.items.popleft()
                 self.dropped += 1
             self.items.append(item)
+            self.peak = max(self.peak, len(self.items))
             self.cond.notify()
 
     def get(self, timeout: float) -> Any | None:
@@ -68,83 +97,155 @@ class RecalibratorNode(Node):
     """Parameters are declared in __init__ (so --print-config needs no model); start() loads the model, resumes a
     persisted calibration and starts the subscriptions, services and threads."""
 
-    def __init__(self, name: str = NODE_NAME) -> None:
-        super().__init__(name)
-        from selfcal_ros.ros_params import declare_all, make_set_callback
+    def __init__(self, name: str = NODE_NAME, **node_kwargs: Any) -> None:
+        super().__init__(name, **node_kwargs)
+        from selfcal_ros.ros_params import declare_all, make_set_callback, unknown_overrides
 
         self.params: dict[str, Any] = declare_all(self)
         self.add_on_set_parameters_callback(make_set_callback(self._on_params))
         self.calibrator = None
-        self.nominal = None            # PinholeCamera from /camera/camera_info (or the resumed file)
+        self.nominal = None            # PinholeCamera (FisheyeCamera for a fisheye camera_model) from /camera/camera_info (or the resumed file)
         self.nominal_info: dict | None = None
         self.start_camera = None       # resumed / externally set calibration, used when the calibrator is built
-        self.published = None          # PinholeCamera last published
+        self.published = None          # PinholeCamera (or FisheyeCamera) last published
+        self.fit_rms_px: float | None = None          # fisheye: residual of the published equidistant fit
+        self.nominal_fit_rms_px: float | None = None  # fisheye: residual of the nominal's equidistant -> model fit
+        self._info_cache: tuple[Any, Any] | None = None   # (camera_info key, camera): one fit per distinct nominal
         self.state, self.reason, self.confidence, self.last_loss = "waiting for camera_info", "", 0.0, float("nan")
         self.accepted = 0
         self.frame_id, self.last_stamp = "", None
+        self.keyframe_stamp: float | None = None   # stamp of the newest keyframe (stationary detection)
+        self.encoding = ""
         self.latencies: deque[float] = deque(maxlen=2000)   # image-callback seconds (bench + diagnostics)
         self.decode_times: deque[float] = deque(maxlen=2000)  # image decoding on the ingest thread
-        self.decode_errors = 0
+        self.lags: deque[float] = deque(maxlen=2000)        # watchdog timer lateness: is the executor blocked?
+        self.decode_errors = 0         # messages that could not be decoded (encoding, size, corrupt data)
+        self.rejected = 0              # decoded frames without texture (black, saturated)
+        self.frame_errors = 0          # unexpected exceptions on one frame (a bug: logged as ERROR)
+        self.callback_errors = 0       # unexpected exceptions in executor callbacks (a bug: logged as ERROR)
+        self.diverged = 0              # rounds rolled back by the calibrator (non-finite loss)
+        self.save_errors = 0
+        self.save_error: str | None = None   # last persistence problem, cleared by a successful save
+        self.model_error: str | None = None  # no usable model: publishing only, no recalibration
         self.received = 0              # image messages that reached the callback
-        self._warned: set[str] = set()
+        self.faults: dict[str, str] = {}     # thread -> its last fault, until it works again
+        self.restarts = {t: 0 for t in THREADS}
+        self._consecutive = {t: 0 for t in THREADS}
+        self._died: dict[str, float] = {}
+        self._failpoints = parse_failpoints(os.environ.get("SELFCAL_FAILPOINTS", ""))
+        self._log_seen: OrderedDict[str, list] = OrderedDict()   # throttled messages: key -> [last time, count]
+        self.recent_log: deque[tuple[str, str]] = deque(maxlen=200)   # (level, line): tests and post-mortems
         self._lock = threading.RLock()
         self._stop = threading.Event()
-        self._threads: list[threading.Thread] = []
+        self._threads: dict[str, threading.Thread] = {}
+        self._last_tick: float | None = None
         self.queue = FrameQueue(self.params["queue_size"])
+        for n in unknown_overrides(self):
+            self._log("warning", f"unknown parameter '{n}' ignored (known: see --print-config)")
 
     # -- set-up ----------------------------------------------------------------------------------------------
-    def start(self) -> None:
+    def start(self, threads: bool = True) -> None:
+        """threads=False: no ingest / worker threads (tests drive `ingest_pending()` and `worker_step()`)."""
         self.calib_file = Path(self.params["calibration_file"] or default_calibration_file(self.params["camera_name"]))
+        self._clean_stale_temp()
+        self._check_writable()
         self._load_model()
         self._resume()
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
         self.pub_info = self.create_publisher(CameraInfo, CALIBRATED_TOPIC, latched)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.create_subscription(Image, IMAGE_TOPIC, self._on_image, qos_profile_sensor_data)
-        self.create_subscription(CompressedImage, COMPRESSED_TOPIC, self._on_compressed, qos_profile_sensor_data)
+        g = self._guard
+        self.create_subscription(Image, IMAGE_TOPIC, g(self._on_image), qos_profile_sensor_data)
+        self.create_subscription(CompressedImage, COMPRESSED_TOPIC, g(self._on_compressed), qos_profile_sensor_data)
         # camera_info drivers publish with either QoS; best effort receives from both.
-        self.create_subscription(CameraInfo, INFO_TOPIC, self._on_info, qos_profile_sensor_data)
+        self.create_subscription(CameraInfo, INFO_TOPIC, g(self._on_info), qos_profile_sensor_data)
         services = MutuallyExclusiveCallbackGroup()
-        self.create_service(Trigger, "~/reset", self._srv_reset, callback_group=services)
-        self.create_service(Trigger, "~/save", self._srv_save, callback_group=services)
-        self.create_service(SetCameraInfo, "set_camera_info", self._srv_set_camera_info, callback_group=services)
-        self.create_timer(self.params["diagnostics_period_s"], self._publish_diagnostics)
+        self.create_service(Trigger, "~/reset", g(self._srv_reset), callback_group=services)
+        self.create_service(Trigger, "~/save", g(self._srv_save), callback_group=services)
+        self.create_service(SetCameraInfo, "set_camera_info", g(self._srv_set_camera_info), callback_group=services)
+        self.create_timer(self.params["diagnostics_period_s"], g(self._publish_diagnostics))
         if self.published is not None:
             self._publish(self.published)  # downstream has a calibration from the first moment
-        for target in (self._ingest_loop, self._worker_loop):
-            t = threading.Thread(target=target, name=target.__name__, daemon=True)
-            t.start()
-            self._threads.append(t)
+        if threads:
+            for name in THREADS:
+                self._spawn(name)
+            self.create_timer(WATCHDOG_PERIOD_S, g(self._watchdog))
         self.get_logger().info(f"calibration file {self.calib_file}")
 
+    def _guard(self, fn):
+        """An exception escaping a callback would end executor.spin() and with it the node: log it instead.
+        A service answers with its (unfilled, success=False) response."""
+        def callback(*args):
+            try:
+                return fn(*args)
+            except Exception as e:  # noqa: BLE001 - a bug in one callback must not stop the node
+                self.callback_errors += 1
+                self._log_throttled("error", f"{fn.__name__} failed: {type(e).__name__}: {e}")
+                return args[-1] if len(args) == 2 else None
+        return callback
+
+    def _clean_stale_temp(self) -> None:
+        """A process killed inside the atomic writer leaves its temp file (never the target): remove those."""
+        for tmp in self.calib_file.parent.glob(f".{self.calib_file.name}.*.tmp"):
+            try:
+                tmp.unlink()
+                self._log("warning", f"removed {tmp.name}, left by a save that was interrupted")
+            except OSError:
+                pass
+
+    def _check_writable(self) -> None:
+        """Say at start-up, not at the first accepted calibration, that persistence cannot work."""
+        parent = self.calib_file.parent
+        try:
+            if parent.exists() and not parent.is_dir():
+                raise NotADirectoryError(errno.ENOTDIR, f"{parent} is not a directory")
+            parent.mkdir(parents=True, exist_ok=True)
+            problem = ("it is a directory" if self.calib_file.is_dir() else
+                       None if os.access(parent, os.W_OK) else f"{parent} is not writable")
+        except OSError as e:
+            problem = e.strerror or type(e).__name__
+        if problem:
+            self.save_error = f"calibration file {self.calib_file} cannot be written ({problem})"
+            self._log("error", f"{self.save_error}: calibrations are published but will not persist")
+
     def _load_model(self) -> None:
-        """Load the checkpoint at start-up (fails early, one line); the calibrator is built from it once a
-        camera is known."""
+        """Load the checkpoint at start-up. Without a usable one the node still serves the persisted / nominal
+        K downstream (ERROR on /diagnostics), so a bad model file never leaves perception without a calibration."""
         from selfcal_ros.core.calibrator import load_model
         from selfcal_ros.train import default_model_path
 
         self.loaded = None
-        if not self.params["model_path"] and not default_model_path().is_file():
-            # An install without the bundled model still serves the nominal / persisted K downstream.
-            self.get_logger().error(f"bundled default model missing ({default_model_path()}): publishing the "
-                                    "nominal calibration only, no recalibration (set model_path)")
+        try:
+            if not self.params["model_path"] and not default_model_path().is_file():
+                raise UserError(f"bundled default model missing ({default_model_path()}); set model_path")
+            self.loaded = load_model(self.params)
+        except UserError as e:
+            self.model_error = f"no recalibration: {e}"
+            self._log("error", f"{self.model_error}; publishing the persisted / nominal calibration only")
             return
-        self.loaded = load_model(self.params)
         self.get_logger().info(f"model {self.loaded.path} on {self.loaded.device}")
 
     def _resume(self) -> None:
         """A persisted calibration becomes the starting and published K; a corrupt one is set aside."""
         from selfcal_ros.core.camera import PinholeCamera, read_camera_info_yaml
+        from selfcal_ros.core.fisheye_camera import FisheyeCamera
 
         if not self.calib_file.is_file():
             return
         try:
             info = read_camera_info_yaml(self.calib_file)
-            cam = PinholeCamera.from_camera_info(info)
+            model = self.params["camera_model"]
+            # A fisheye file keeps its native parameters beside the equidistant K, D (FisheyeCamera.save_yaml).
+            cam = PinholeCamera.from_camera_info(info) if model == "pinhole" else \
+                FisheyeCamera.load_yaml(self.calib_file, model)
         except UserError as e:
             bad = self.calib_file.with_name(self.calib_file.name + ".corrupt")
-            os.replace(self.calib_file, bad)
-            self.get_logger().warning(f"calibration file unusable ({e}); starting from the nominal K, file kept as {bad}")
+            try:
+                os.replace(self.calib_file, bad)
+                kept = f"file kept as {bad}"
+            except OSError as oe:
+                kept = f"could not set it aside ({oe.strerror})"
+            self._log("warning", f"calibration file unusable ({e}); starting from the nominal K, {kept}")
             return
         self.start_camera = self.published = cam
         self.nominal_info = {k: info[k] for k in ("d", "distortion_model")}
@@ -153,8 +254,37 @@ class RecalibratorNode(Node):
 
     def stop(self) -> None:
         self._stop.set()
-        for t in self._threads:
+        for t in list(self._threads.values()):
             t.join(timeout=30)
+
+    # -- logging ---------------------------------------------------------------------------------------------
+    def _log(self, level: str, text: str) -> None:
+        self.recent_log.append((level, text))
+        logger = self.get_logger()
+        # One call site per severity: rclpy refuses a second severity from the same line.
+        if level == "error":
+            logger.error(text)
+        elif level == "warning":
+            logger.warning(text)
+        else:
+            logger.info(text)
+
+    def _log_throttled(self, level: str, text: str) -> None:
+        """Bad input is logged once per kind (numbers ignored), then at most every LOG_REPEAT_S with a count,
+        so a broken stream neither floods the log nor grows memory (at most 64 kinds are remembered)."""
+        key = re.sub(r"[-+]?\d[\d.e+-]*", "#", text)
+        now = time.monotonic()
+        with self._lock:
+            seen = self._log_seen.get(key)
+            if seen is not None and now - seen[0] < LOG_REPEAT_S:
+                seen[1] += 1
+                return
+            repeats = seen[1] if seen else 0
+            self._log_seen[key] = [now, 0]
+            self._log_seen.move_to_end(key)
+            while len(self._log_seen) > 64:
+                self._log_seen.popitem(last=False)
+        self._log(level, text + (f" (and {repeats} similar since)" if repeats else ""))
 
     # -- callbacks (executor threads; no calibration work here) ----------------------------------------------
     def _on_image(self, msg: Image) -> None:
@@ -176,14 +306,13 @@ class RecalibratorNode(Node):
         self.latencies.append(time.perf_counter() - t0)
 
     def _on_info(self, msg: CameraInfo) -> None:
-        from selfcal_ros.core.camera import PinholeCamera
         from selfcal_ros.ros_convert import camera_info_to_dict
 
         info = camera_info_to_dict(msg)
         try:
-            cam = PinholeCamera.from_camera_info(info)
+            cam = self._camera_from_info(info, cache=True)
         except UserError as e:
-            self._warn_once(f"ignoring nominal camera_info: {e}")
+            self._log_throttled("warning", f"ignoring nominal camera_info: {e}")
             return
         with self._lock:
             if self.nominal == cam:
@@ -201,88 +330,222 @@ class RecalibratorNode(Node):
             self.get_logger().info(f"nominal camera_info: {_fmt(cam)}")
             self._publish(self.published)
 
+    def _camera_from_info(self, info: dict, cache: bool = False):
+        """CameraInfo plain data -> the camera the calibrator learns: K as a PinholeCamera, or for a fisheye
+        camera_model the model fitted to the `equidistant` camera_info (UserError for another distortion model).
+        cache: the nominal arrives with every frame, the fit costs ~0.1-1 s: refit only when the message changes."""
+        from selfcal_ros.core.camera import PinholeCamera
+        from selfcal_ros.core.fisheye_camera import EQUIDISTANT, camera_from_info
+
+        model = self.params["camera_model"]
+        if model == "pinhole":
+            if info.get("distortion_model") == EQUIDISTANT:
+                self._log_throttled("warning", f"camera_info is {EQUIDISTANT} (a fisheye) but camera_model is "
+                                               "pinhole: its K is learned as a pinhole K; set camera_model ucm, eucm "
+                                               "or ds")
+            return PinholeCamera.from_camera_info(info)
+        key = (info.get("width"), info.get("height"), info.get("distortion_model"), tuple(info.get("k") or ()),
+               tuple(info.get("d") or ()))
+        hit = self._info_cache
+        if cache and hit is not None and hit[0] == key:
+            return hit[1]
+        cam = camera_from_info(info, model)
+        if cache:
+            self._info_cache = (key, cam)
+            self.nominal_fit_rms_px = cam.fit_rms_px
+        return cam
+
     def _on_params(self, updates: dict[str, Any]) -> None:
         self.params.update(updates)
         if self.calibrator is not None:
             self.calibrator.set_option(**updates)
         if "queue_size" in updates:
             self.queue.size = updates["queue_size"]
+        if "calibration_file" in updates and hasattr(self, "calib_file"):
+            self.calib_file = Path(updates["calibration_file"] or default_calibration_file(self.params["camera_name"]))
 
     # -- threads ---------------------------------------------------------------------------------------------
+    def _failpoint(self, name: str) -> None:
+        n = self._failpoints.get(name, 0)
+        if n:
+            self._failpoints[name] = n - 1 if n > 0 else n
+            raise RuntimeError(f"failpoint {name}")
+
+    def _spawn(self, name: str) -> None:
+        loop = {"ingest": self._ingest_loop, "worker": self._worker_loop}[name]
+        t = threading.Thread(target=self._thread_main, args=(name, loop), name=f"selfcal-{name}", daemon=True)
+        self._threads[name] = t
+        t.start()
+
+    def _thread_main(self, name: str, loop) -> None:
+        try:
+            loop()
+        except Exception as e:  # noqa: BLE001 - any fault: the watchdog restarts this thread
+            self._on_fault(name, e)
+
+    def _on_fault(self, name: str, e: BaseException) -> None:
+        text = f"{name} thread failed: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
+        with self._lock:
+            self.faults[name] = text
+            self._died[name] = time.monotonic()
+            self._consecutive[name] += 1
+        self._log("error", f"{text}; the last good calibration stays published, restarting the thread")
+        self.get_logger().debug("".join(traceback.format_exception(e)))   # for developers, not the operator
+
+    def _recovered(self, name: str) -> None:
+        if self._consecutive[name] or name in self.faults:
+            with self._lock:
+                self._consecutive[name] = 0
+                self.faults.pop(name, None)
+
+    def _watchdog(self) -> None:
+        """On the executor: measures its own lateness (a blocked executor shows here) and restarts dead threads."""
+        now = time.monotonic()
+        if self._last_tick is not None:
+            self.lags.append(max(0.0, now - self._last_tick - WATCHDOG_PERIOD_S))
+        self._last_tick = now
+        if self._stop.is_set():
+            return
+        for name, t in list(self._threads.items()):
+            if t.is_alive():
+                continue
+            with self._lock:
+                if name not in self._died:  # died without an Exception (SystemExit, ...): still a fault
+                    self.faults[name] = f"{name} thread exited unexpectedly"
+                    self._died[name], self._consecutive[name] = now, self._consecutive[name] + 1
+                backoff = min(BACKOFF_MAX_S, WATCHDOG_PERIOD_S * 2 ** (self._consecutive[name] - 1))
+                if now - self._died[name] < backoff:
+                    continue
+                del self._died[name]
+                self.restarts[name] += 1
+            self._log("warning", f"{name} thread restarted (restart {self.restarts[name]})")
+            self._spawn(name)
+
     def _ensure_calibrator(self) -> bool:
+        from selfcal_ros.core.calibrator import calibrator_from_params
+
         with self._lock:
             if self.calibrator is not None:
                 return True
-            nominal = self.nominal or self.start_camera
+            nominal, start = self.nominal or self.start_camera, self.start_camera
             if nominal is None or self.loaded is None:
                 return False
-            from selfcal_ros.core.calibrator import calibrator_from_params
-
-            self.calibrator = calibrator_from_params(self.params, nominal, self.start_camera, self.loaded)
+        # Built outside the lock: it takes ~0.5 s, and executor callbacks (camera_info, services) take the lock.
+        cal = calibrator_from_params(self.params, nominal, start, self.loaded)
+        with self._lock:
+            if self.nominal is not None and self.nominal != nominal:
+                cal.set_nominal(self.nominal)   # a new nominal arrived meanwhile
+            if self.start_camera is not start:  # set_camera_info or ~/reset meanwhile
+                cal.set_reference(self.start_camera) if self.start_camera else cal.reset(self.nominal or nominal)
+            self.calibrator = cal
             self.state = "collecting"
-            return True
+        return True
 
     def _ingest_loop(self) -> None:
-        from selfcal_ros.ros_convert import stamp_to_sec
-
         while not self._stop.is_set():
             item = self.queue.get(timeout=0.2)
-            if item is None:
-                continue
-            msg, decode = item
-            try:
-                t0 = time.perf_counter()
-                image = decode(msg)
-                self.decode_times.append(time.perf_counter() - t0)
-            except UserError as e:
-                self.decode_errors += 1
-                self._warn_once(f"dropping image: {e}")
-                continue
-            stamp, frame_id = stamp_to_sec(msg.header.stamp), str(msg.header.frame_id)
-            try:
-                if not self._ensure_calibrator():
-                    if self.loaded is not None:
-                        self._warn_once(f"waiting for {INFO_TOPIC} (no nominal calibration yet): images are skipped")
-                    continue
-                before = self.calibrator.image_size
-                self.calibrator.add_frame(stamp, image)
-                self.frame_id, self.last_stamp = frame_id, stamp
-            except UserError as e:
-                self._warn_once(f"frame skipped: {e}")
-                continue
-            except Exception as e:  # noqa: BLE001 - the node stays alive whatever one frame does
-                self.get_logger().error(f"frame skipped: {type(e).__name__}: {e}")
-                continue
-            for note in self.calibrator.pop_events():
-                self.get_logger().warning(note)
-            if before != self.calibrator.image_size:
+            if item is not None:
+                self.ingest(item)
+
+    def ingest_pending(self) -> int:
+        """Process every queued frame now, on the caller's thread (tests); returns how many."""
+        n = 0
+        while (item := self.queue.get(timeout=0.0)) is not None:
+            self.ingest(item)
+            n += 1
+        return n
+
+    def ingest(self, item: tuple[Any, Any]) -> None:
+        """One queued message: decode, check, hand to the calibrator. Bad input costs one throttled line."""
+        from selfcal_ros.ros_convert import stamp_to_sec
+
+        self._failpoint("ingest")
+        msg, decode = item
+        try:
+            t0 = time.perf_counter()
+            image = decode(msg)
+            self.decode_times.append(time.perf_counter() - t0)
+        except UserError as e:
+            self.decode_errors += 1
+            self._log_throttled("warning", f"dropping image: {e}")
+            return
+        encoding = str(getattr(msg, "encoding", None) or getattr(msg, "format", ""))
+        if self.encoding and encoding != self.encoding:
+            self._log_throttled("info", f"image encoding changed {self.encoding} -> {encoding}")
+        self.encoding = encoding
+        problem = frame_problem(image)
+        if problem:
+            self.rejected += 1
+            self._log_throttled("warning", f"frame skipped: {problem}")
+            return
+        stamp, frame_id = stamp_to_sec(msg.header.stamp), str(msg.header.frame_id)
+        try:
+            if not self._ensure_calibrator():
+                if self.loaded is not None:
+                    self._log_throttled("warning", f"waiting for {INFO_TOPIC} (no nominal calibration yet): "
+                                                   "images are skipped")
+                return
+            before = self.calibrator.image_size
+            if self.calibrator.add_frame(stamp, image):
+                self.keyframe_stamp = stamp
+            self.frame_id, self.last_stamp = frame_id, stamp
+        except UserError as e:
+            self._log_throttled("warning", f"frame skipped: {e}")
+            return
+        except Exception as e:  # noqa: BLE001 - the node stays alive whatever one frame does
+            self.frame_errors += 1
+            self._log_throttled("error", f"frame skipped: {type(e).__name__}: {e}")
+            return
+        self._recovered("ingest")
+        for note in self.calibrator.pop_events():
+            self._log_throttled("warning", note)
+        size = self.calibrator.image_size
+        if before != size:
+            self._check_aspect(size)
+            if self.calibrator.published != self.published:
                 self._publish(self.calibrator.published)  # K at the new image resolution
+
+    def _check_aspect(self, size: tuple[int, int]) -> None:
+        """Images with another aspect ratio than the nominal's are probably another camera mode (a crop, not a
+        scale): K is still scaled per axis, but say so."""
+        ref = self.nominal or self.start_camera
+        if ref is not None and abs((size[0] / size[1]) / (ref.width / ref.height) - 1.0) > 0.02:
+            self._log_throttled("warning", f"images {size[0]}x{size[1]} have another aspect ratio than the nominal "
+                                           f"{ref.width}x{ref.height}: K scaled per axis, check the camera mode")
 
     def _worker_loop(self) -> None:
         idle = 0
         while not self._stop.is_set():
-            cal = self.calibrator
-            if cal is None or not cal.ready() or (cal.keyframes_since_round == 0 and idle >= self.params["idle_rounds"]):
+            ran, idle = self.worker_step(idle)
+            if not ran:
                 self._stop.wait(0.1)
-                continue
-            idle = 0 if cal.keyframes_since_round > 0 else idle + 1
-            try:
-                est = cal.run_round()
-            except Exception as e:  # noqa: BLE001 - keep publishing the last good K
-                self.get_logger().error(f"round failed: {type(e).__name__}: {e}")
-                self._stop.wait(1.0)
-                continue
-            self._on_estimate(est)
+
+    def worker_step(self, idle: int = 0) -> tuple[bool, int]:
+        """One fine-tuning round if one is due -> (ran?, idle rounds so far). Exceptions propagate: the thread
+        dies and the watchdog restarts it (the published K is only ever replaced by an accepted estimate)."""
+        cal = self.calibrator
+        if cal is None or not cal.ready() or (cal.keyframes_since_round == 0 and idle >= self.params["idle_rounds"]):
+            return False, idle
+        idle = 0 if cal.keyframes_since_round > 0 else idle + 1
+        self._failpoint("worker_round")
+        est = cal.run_round()
+        self._on_estimate(est)
+        self._recovered("worker")
+        return True, idle
 
     def _on_estimate(self, est) -> None:
         with self._lock:
             self.reason, self.confidence, self.last_loss = est.reason, est.confidence, est.loss
             self.state = "calibrated" if self.accepted or est.accepted else "calibrating"
+            if est.reason.startswith("hold: diverged"):
+                self.diverged += 1
         if est.accepted:
             self.accepted += 1
             self.get_logger().info(f"round {est.round}: {est.reason}; K {_fmt(est.published)}")
             self._publish(est.published, est.stamp)
             self._persist(est.published)
+        elif est.reason.startswith("hold: diverged"):
+            self._log_throttled("warning", f"round {est.round}: {est.reason}")
         else:
             self.get_logger().debug(f"round {est.round}: {est.reason}")
 
@@ -298,49 +561,92 @@ class RecalibratorNode(Node):
         cal = self.calibrator
         if cal is not None and cal.image_size is not None and (cam.width, cam.height) != cal.image_size:
             cam = cam.scaled(*cal.image_size)
-        d, model = self._distortion()
         t = stamp if stamp is not None else self.last_stamp
-        msg = dict_to_camera_info(cam.to_camera_info(d, model), sec_to_stamp(t) if t is not None else
+        if hasattr(cam, "camera_info_and_residual"):   # a fisheye: equidistant K, D fitted over its field of view
+            info, self.fit_rms_px = cam.camera_info_and_residual(self.frame_id)
+        else:
+            d, model = self._distortion()
+            info = cam.to_camera_info(d, model)
+        msg = dict_to_camera_info(info, sec_to_stamp(t) if t is not None else
                                   self.get_clock().now().to_msg(), self.frame_id)
         with self._lock:
             self.published = cam
         self.pub_info.publish(msg)
 
     def _persist(self, cam) -> bool:
+        """Atomic write (temp file, fsync, rename): a crash or power cut leaves the old or the new file."""
         d, model = self._distortion()
         try:
-            cam.save_yaml(self.calib_file, self.params["camera_name"], d, model)
-            return True
+            if hasattr(cam, "camera_info_and_residual"):   # a fisheye: equidistant K, D plus the native block
+                cam.save_yaml(self.calib_file, self.params["camera_name"])
+            else:
+                cam.save_yaml(self.calib_file, self.params["camera_name"], d, model)
         except (OSError, UserError) as e:
-            self.get_logger().error(f"cannot save calibration to {self.calib_file}: {e}")
+            self.save_errors += 1
+            self.save_error = f"cannot save calibration to {self.calib_file}: {getattr(e, 'strerror', None) or e}"
+            self._log_throttled("error", self.save_error)
             return False
+        self.save_error = None
+        return True
 
-    def _publish_diagnostics(self) -> None:
+    def diagnostics_values(self) -> tuple[int, str, dict[str, str]]:
+        """-> (level, message, key/values) of the /diagnostics status."""
         cal = self.calibrator
-        lat = np.array(self.latencies) * 1e3 if self.latencies else np.array([float("nan")])
-        dec = np.array(self.decode_times) * 1e3 if self.decode_times else np.array([float("nan")])
+
+        def ms(xs) -> np.ndarray:
+            return np.array(xs.copy()) * 1e3 if xs else np.array([float("nan")])  # copy: atomic, others append
+
+        lat, dec, lag = ms(self.latencies), ms(self.decode_times), ms(self.lags)
+        with self._lock:
+            faults = list(self.faults.values())   # a snapshot: threads change it
+        still = (self.last_stamp - self.keyframe_stamp) if self.last_stamp is not None and \
+            self.keyframe_stamp is not None else 0.0
         values = {"state": self.state, "confidence": f"{self.confidence:.3f}", "reason": self.reason,
                   "rounds": str(cal.rounds if cal else 0), "steps": str(cal.steps if cal else 0),
                   "loss": f"{self.last_loss:.5f}", "accepted": str(self.accepted),
-                  "received": str(self.received), "frames": str(cal.frames_seen if cal else 0), "keyframes": str(cal.keyframes if cal else 0),
-                  "dropped": str(self.queue.dropped), "decode_errors": str(self.decode_errors),
+                  "received": str(self.received), "frames": str(cal.frames_seen if cal else 0),
+                  "keyframes": str(cal.keyframes if cal else 0),
+                  "dropped": str(self.queue.dropped), "queue": str(len(self.queue)), "queue_peak": str(self.queue.peak),
+                  "queue_size": str(self.queue.size), "buffer": str(len(cal.buffer) if cal else 0),
+                  "decode_errors": str(self.decode_errors), "rejected_frames": str(self.rejected),
+                  "frame_errors": str(self.frame_errors), "diverged": str(self.diverged),
+                  "save_errors": str(self.save_errors), "seconds_since_keyframe": f"{still:.1f}",
+                  "worker_restarts": str(self.restarts["worker"]), "ingest_restarts": str(self.restarts["ingest"]),
+                  "fault": "; ".join(faults), "callback_errors": str(self.callback_errors),
                   "callback_ms_median": f"{np.median(lat):.3f}", "callback_ms_p99": f"{np.percentile(lat, 99):.3f}",
-                  "decode_ms_median": f"{np.median(dec):.3f}", "decode_ms_p99": f"{np.percentile(dec, 99):.3f}"}
+                  "callback_ms_max": f"{np.max(lat):.3f}",
+                  "decode_ms_median": f"{np.median(dec):.3f}", "decode_ms_p99": f"{np.percentile(dec, 99):.3f}",
+                  "executor_lag_ms_p99": f"{np.percentile(lag, 99):.3f}", "executor_lag_ms_max": f"{np.max(lag):.3f}"}
         if self.published is not None:
             values.update({k: f"{v:.3f}" for k, v in self.published.as_dict().items()})
-        level = DiagnosticStatus.OK if self.published is not None else DiagnosticStatus.WARN
+        values["camera_model"] = self.params["camera_model"]
+        if self.params["camera_model"] != "pinhole":
+            # The native parameters above (fx .. and the shape, more digits for the shape), the published form,
+            # and how well the published form reproduces them.
+            if self.published is not None:
+                values.update({k: f"{v:.6f}" for k, v in list(self.published.as_dict().items())[4:]})
+            values["distortion_model"] = "equidistant"
+            values["equidistant_fit_rms_px"] = "" if self.fit_rms_px is None else f"{self.fit_rms_px:.4f}"
+            values["nominal_fit_rms_px"] = "" if self.nominal_fit_rms_px is None else f"{self.nominal_fit_rms_px:.4f}"
+        message = self.reason or self.state
+        if faults or self.model_error:
+            level, message = DiagnosticStatus.ERROR, "; ".join([*faults, self.model_error or ""]).strip("; ")
+        elif self.published is None or self.save_error or self.reason.startswith("hold: diverged"):
+            level = DiagnosticStatus.WARN
+            message = self.save_error or message
+        else:
+            level = DiagnosticStatus.OK
+        if cal is not None and still > STATIONARY_S and level == DiagnosticStatus.OK:
+            message = f"no motion for {still:.0f} s: holding the published K ({message})"
+        return level, message, values
+
+    def _publish_diagnostics(self) -> None:
+        level, message, values = self.diagnostics_values()
         status = DiagnosticStatus(level=level, name=f"{self.get_name()}: calibration", hardware_id=self.frame_id,
-                                  message=self.reason or self.state,
-                                  values=[KeyValue(key=k, value=v) for k, v in values.items()])
+                                  message=message, values=[KeyValue(key=k, value=v) for k, v in values.items()])
         arr = DiagnosticArray(status=[status])
         arr.header.stamp = self.get_clock().now().to_msg()
         self.pub_diag.publish(arr)
-
-    def _warn_once(self, text: str) -> None:
-        """Bad input is logged once per distinct message, so a broken stream does not flood the log."""
-        if text not in self._warned:
-            self._warned.add(text)
-            self.get_logger().warning(text)
 
     # -- services --------------------------------------------------------------------------------------------
     def _srv_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
@@ -354,7 +660,10 @@ class RecalibratorNode(Node):
         self.start_camera = None
         self.accepted, self.state, self.reason, self.confidence = 0, "nominal", "reset to the nominal K", 0.0
         self._publish(nominal)
-        self.calib_file.unlink(missing_ok=True)  # a restart must not resume what was just reset
+        try:
+            self.calib_file.unlink(missing_ok=True)  # a restart must not resume what was just reset
+        except OSError as e:
+            self._log("error", f"cannot remove {self.calib_file} ({e.strerror}): a restart would resume it")
         response.success, response.message = True, f"reset to the nominal K {_fmt(nominal)}"
         return response
 
@@ -364,17 +673,17 @@ class RecalibratorNode(Node):
             response.success, response.message = False, "no calibration to save yet"
         else:
             response.success = self._persist(cam)
-            response.message = f"saved {_fmt(cam)} to {self.calib_file}" if response.success else "save failed"
+            response.message = f"saved {_fmt(cam)} to {self.calib_file}" if response.success else \
+                f"save failed: {self.save_error}"
         return response
 
     def _srv_set_camera_info(self, request: SetCameraInfo.Request,
                              response: SetCameraInfo.Response) -> SetCameraInfo.Response:
-        from selfcal_ros.core.camera import PinholeCamera
         from selfcal_ros.ros_convert import camera_info_to_dict
 
         info = camera_info_to_dict(request.camera_info)
         try:
-            cam = PinholeCamera.from_camera_info(info)
+            cam = self._camera_from_info(info)
         except UserError as e:
             response.success, response.status_message = False, f"refused: {e}"
             return response
@@ -418,11 +727,28 @@ def _check_params_files(argv: list[str]) -> None:
             continue
         try:
             with open(path, encoding="utf-8") as f:
-                yaml.safe_load(f)
+                doc = yaml.safe_load(f)
         except OSError as e:
             raise UserError(f"cannot read parameter file {path}: {e.strerror}") from None
-        except yaml.YAMLError as e:
+        except (yaml.YAMLError, UnicodeDecodeError) as e:
             raise UserError(f"parameter file {path} is not valid YAML: {str(e).splitlines()[0]}") from None
+        _check_params_layout(doc, path)
+
+
+def _check_params_layout(doc: Any, path: str) -> None:
+    """`node: {ros__parameters: {...}}` (namespaces may nest); rcl's own message for a wrong layout names C files."""
+    if doc is None:
+        return
+    if not isinstance(doc, dict):
+        raise UserError(f"parameter file {path}: expected a mapping of node names, got a {type(doc).__name__}")
+    for key, value in doc.items():
+        if key == "ros__parameters":
+            if not isinstance(value, dict):
+                raise UserError(f"parameter file {path}: 'ros__parameters' must be a mapping of names to values")
+        elif isinstance(value, dict):
+            _check_params_layout(value, path)
+        else:
+            raise UserError(f"parameter file {path}: '{key}' must be a node name holding 'ros__parameters'")
 
 
 def main(argv: list[str] | None = None) -> int:

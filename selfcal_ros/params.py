@@ -20,6 +20,7 @@ class ParamSpec:
     max: float | None = None
     choices: tuple[str, ...] | None = None
     read_only: bool = False  # True: needs a restart (device, model), not changeable at run time
+    step: int | None = None  # integers: the value must be a multiple of this (net sizes: the encoder's stride)
 
 
 PARAMS: tuple[ParamSpec, ...] = (
@@ -27,18 +28,25 @@ PARAMS: tuple[ParamSpec, ...] = (
               choices=("auto", "cpu", "cuda"), read_only=True),
     ParamSpec("model_path", "", "Checkpoint to fine-tune; empty = the bundled default model", read_only=True),
     ParamSpec("camera_model", "pinhole", "Camera model learned by the IntrinsicNet",
-              choices=("pinhole",), read_only=True),
+              choices=("pinhole", "ucm", "eucm", "ds"), read_only=True),
     ParamSpec("net_width", 0, "Network input width in pixels, a multiple of 32 (K is rescaled to the image size); "
-              "0 = the checkpoint's training width", 0, 2048, read_only=True),
+              "0 = the checkpoint's training width", 0, 2048, read_only=True, step=32),
     ParamSpec("net_height", 0, "Network input height in pixels, a multiple of 32; 0 = the checkpoint's training "
-              "height", 0, 1024, read_only=True),
+              "height", 0, 1024, read_only=True, step=32),
     ParamSpec("calibration_file", "", "camera_info YAML where accepted calibrations are persisted; empty = "
               "$HOME/.ros/selfcal_ros/<camera_name>.yaml"),
     ParamSpec("steps_per_round", 10, "Fine-tuning steps in one round", 1, 1000),
     ParamSpec("triplets_per_step", 4, "Triplets per fine-tuning batch", 1, 64),
     ParamSpec("buffer_size", 64, "Most triplets kept in the buffer (oldest dropped)", 3, 10000),
     ParamSpec("lr_intrinsics", 1e-2, "Adam learning rate of the IntrinsicNet", 0.0, 1.0),
-    ParamSpec("lr_pose", 1e-4, "Adam learning rate of the pose net", 0.0, 1.0),
+    ParamSpec("lr_pose", 1e-4, "Adam learning rate of the pose net (decoder; used when pose_refine is off)",
+              0.0, 1.0),
+    ParamSpec("pose_refine", True, "Free per-triplet poses (PnP start, refined with K) instead of fine-tuning the "
+              "pose net; the A/B test then re-fits the held-out poses for each K"),
+    ParamSpec("lr_pose_refine", 1e-4, "Adam learning rate of the per-triplet poses (rad, depth units)", 0.0, 1.0),
+    ParamSpec("ab_pose_steps", 20, "Pose-only refinement steps per camera in the A/B test", 0, 1000),
+    ParamSpec("min_principal_point_fov_deg", 40.0, "cx / cy is held at its published value when the image spans "
+              "less field of view than this along its axis (too narrow to observe it); 0 = always learn", 0.0, 180.0),
     ParamSpec("min_keyframe_motion_px", 1.0, "Median image motion (px at net size) below which a frame is skipped",
               0.0, 100.0),
     ParamSpec("max_time_gap_s", 0.5, "Largest gap between frames of one triplet", 0.001, 60.0),
@@ -88,6 +96,8 @@ def check_value(name: str, value: Any) -> Any:
         raise UserError(f"parameter '{name}' must be finite, got {value!r}")
     if spec.min is not None and not (spec.min <= value <= spec.max):
         raise UserError(f"parameter '{name}' = {value!r} is out of range [{spec.min}, {spec.max}]")
+    if spec.step and value % spec.step:
+        raise UserError(f"parameter '{name}' = {value!r} must be a multiple of {spec.step}")
     if spec.choices is not None and value not in spec.choices:
         raise UserError(f"parameter '{name}' = {value!r} is not one of {', '.join(spec.choices)}")
     return value
@@ -115,7 +125,10 @@ def load_params_yaml(path: str, node_name: str = "recalibrator") -> dict[str, An
         raise UserError(f"parameter file {path}: expected a mapping of node names")
     for key in (node_name, f"/{node_name}", "/**"):
         section = doc.get(key)
-        if isinstance(section, dict) and isinstance(section.get("ros__parameters"), dict):
-            for name, value in section["ros__parameters"].items():
-                params[name] = check_value(name, value)
+        if section is None:
+            continue
+        if not isinstance(section, dict) or not isinstance(section.get("ros__parameters"), dict):
+            raise UserError(f"parameter file {path}: '{key}' must hold a 'ros__parameters' mapping")
+        for name, value in section["ros__parameters"].items():
+            params[name] = check_value(name, value)
     return params

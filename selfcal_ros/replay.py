@@ -3,6 +3,11 @@
 Schedule (the node runs rounds as fast as its device allows; a replay needs a fixed one to be deterministic):
 a round after every `keyframes_per_round` new keyframes, then `idle_rounds` rounds on the final buffer, as the
 node does when the stream stops.
+
+Fisheye (params camera_model ucm | eucm | ds): the bag's `equidistant` camera_info (nominal and truth) is converted
+to the model (a least-squares fit over the valid field of view); initial / final / truth then carry the native
+parameters, `error` adds each shape parameter's absolute error, and `equidistant` holds the K, D that the node
+would publish for the final camera with the RMS residual (px) of that fit.
 """
 from __future__ import annotations
 
@@ -13,12 +18,34 @@ from pathlib import Path
 from typing import Any, Callable
 
 from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.fisheye_camera import EQUIDISTANT, FisheyeCamera, camera_from_info
 from selfcal_ros.errors import UserError
 
+Camera = PinholeCamera | FisheyeCamera
 
-def _error(cam: PinholeCamera, truth: PinholeCamera) -> dict[str, float]:
-    return {"fx_pct": 100.0 * (cam.fx - truth.fx) / truth.fx, "fy_pct": 100.0 * (cam.fy - truth.fy) / truth.fy,
-            "cx_px": cam.cx - truth.cx, "cy_px": cam.cy - truth.cy}
+
+def _error(cam: Camera, truth: Camera) -> dict[str, float]:
+    err = {"fx_pct": 100.0 * (cam.fx - truth.fx) / truth.fx, "fy_pct": 100.0 * (cam.fy - truth.fy) / truth.fy,
+           "cx_px": cam.cx - truth.cx, "cy_px": cam.cy - truth.cy}
+    c, t = cam.as_dict(), truth.as_dict()
+    err.update({f"{n}_abs": c[n] - t[n] for n in list(t)[4:]})    # a fisheye's shape parameters
+    return err
+
+
+def _camera(info: dict, camera_model: str, bag: str | Path) -> Camera:
+    """The bag's CameraInfo as a camera of `camera_model` (UserError when they do not fit together)."""
+    if camera_model == "pinhole" and info.get("distortion_model") == EQUIDISTANT:
+        raise UserError(f"{bag}: the camera_info is {EQUIDISTANT} (a fisheye): replay it with camera_model ucm, eucm "
+                        "or ds (--camera-model)")
+    return camera_from_info(info, camera_model)
+
+
+def _equidistant(cam: Camera | None) -> dict[str, Any] | None:
+    """K, D and the RMS fit residual (px) of the equidistant CameraInfo the node publishes for a fisheye camera."""
+    if not isinstance(cam, FisheyeCamera):
+        return None
+    info, rms = cam.camera_info_and_residual()
+    return {"distortion_model": EQUIDISTANT, "k": info["k"], "d": info["d"], "fit_rms_px": rms}
 
 
 def _round_entry(est, t: float) -> dict[str, Any]:
@@ -41,9 +68,13 @@ def replay(bag: str | Path, params: dict[str, Any], log: Callable[[str], None] |
     info = read_camera_info(bag, INFO_TOPIC)
     if info is None:
         raise UserError(f"{bag} has no {INFO_TOPIC}: a replay needs the nominal calibration to start from")
-    nominal = PinholeCamera.from_camera_info(info)
+    camera_model = params.get("camera_model", "pinhole")
+    nominal = _camera(info, camera_model, bag)
     truth_info = read_camera_info(bag, TRUTH_TOPIC)
-    truth = PinholeCamera.from_camera_info(truth_info) if truth_info else None
+    truth = _camera(truth_info, camera_model, bag) if truth_info else None
+    if log and isinstance(nominal, FisheyeCamera):
+        log(f"nominal {EQUIDISTANT} camera_info converted to {camera_model}: "
+            + " ".join(f"{k} {v:.4f}" for k, v in nominal.as_dict().items()) + f" (fit RMS {nominal.fit_rms_px:.3f} px)")
     cal = calibrator_from_params(params, nominal)
     per_round, idle = params["keyframes_per_round"], params["idle_rounds"]
     published: list[dict[str, Any]] = []
@@ -58,8 +89,9 @@ def replay(bag: str | Path, params: dict[str, Any], log: Callable[[str], None] |
         if est.accepted:
             published.append({"t": t, **est.published.as_dict(), "confidence": est.confidence})
         if log:
+            shape = "".join(f" {k} {v:.4f}" for k, v in list(est.camera.as_dict().items())[4:])
             log(f"round {est.round:3d} t {t:6.2f} s  fx {est.camera.fx:8.2f} fy {est.camera.fy:8.2f} "
-                f"cx {est.camera.cx:7.2f} cy {est.camera.cy:7.2f}  {est.reason}")
+                f"cx {est.camera.cx:7.2f} cy {est.camera.cy:7.2f}{shape}  {est.reason}")
 
     for frame in read_frames(bag):
         if t0 is None:
@@ -97,7 +129,10 @@ def replay(bag: str | Path, params: dict[str, Any], log: Callable[[str], None] |
             "final": final.as_dict() if final else None,
             "error": _error(final, truth_img) if (final and truth_img) else None,
             "initial_error": _error(initial, truth_img) if truth_img else None,
-            "published": published, "gate": gate, "events": events}
+            "published": published, "gate": gate, "events": events,
+            "camera_model": camera_model,
+            "nominal_fit_rms_px": getattr(nominal, "fit_rms_px", None),   # equidistant -> model conversion
+            "equidistant": _equidistant(final)}
 
 
 def write_report(report: dict[str, Any], path: str | Path) -> None:

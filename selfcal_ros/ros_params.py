@@ -6,6 +6,7 @@ from typing import Any
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 
 from selfcal_ros.errors import UserError
 from selfcal_ros.params import PARAMS, SPECS, check_value
@@ -18,7 +19,7 @@ def _descriptor(spec) -> ParameterDescriptor:
     if spec.min is not None and isinstance(spec.default, float):
         d.floating_point_range = [FloatingPointRange(from_value=float(spec.min), to_value=float(spec.max))]
     elif spec.min is not None and isinstance(spec.default, int) and not isinstance(spec.default, bool):
-        d.integer_range = [IntegerRange(from_value=int(spec.min), to_value=int(spec.max), step=1)]
+        d.integer_range = [IntegerRange(from_value=int(spec.min), to_value=int(spec.max), step=spec.step or 1)]
     return d
 
 
@@ -28,8 +29,18 @@ def _override(node: Node, name: str) -> Any:
     return p.value if p is not None else None
 
 
+def _widen_int_overrides(node: Node) -> None:
+    """`lr_pose: 1` in a YAML file is an int; rclpy would refuse it for a float parameter. Take it as 1.0."""
+    overrides = node._parameter_overrides  # noqa: SLF001
+    for spec in PARAMS:
+        p = overrides.get(spec.name)
+        if p is not None and type(spec.default) is float and type(p.value) is int:
+            overrides[spec.name] = Parameter(spec.name, value=float(p.value))
+
+
 def declare_all(node: Node) -> dict[str, Any]:
     """Declare every parameter; overrides from --params-file / -p are checked. Raises UserError on a bad one."""
+    _widen_int_overrides(node)
     values: dict[str, Any] = {}
     for spec in PARAMS:
         try:
@@ -39,10 +50,16 @@ def declare_all(node: Node) -> dict[str, Any]:
             raise UserError(f"parameter '{spec.name}' must be {type(spec.default).__name__}, "
                             f"got {type(value).__name__} {value!r}") from None
         except InvalidParameterValueException:
-            value = _override(node, spec.name)
-            raise UserError(f"parameter '{spec.name}' = {value!r} is out of range [{spec.min}, {spec.max}]") from None
+            check_value(spec.name, _override(node, spec.name))  # raises with the precise reason (range, step)
+            raise UserError(f"parameter '{spec.name}' = {_override(node, spec.name)!r} is refused") from None
         values[spec.name] = check_value(spec.name, p.value)
     return values
+
+
+def unknown_overrides(node: Node) -> list[str]:
+    """Names given on the command line / params file that no one declared (typos: rclpy ignores them silently)."""
+    return sorted(n for n in node._parameter_overrides  # noqa: SLF001
+                  if not node.has_parameter(n) and not n.startswith("qos_overrides."))
 
 
 def make_set_callback(on_change):

@@ -5,6 +5,8 @@
   ros_helper.py set W H FX FY CX CY                                 call set_camera_info
   ros_helper.py param NAME INT                                      set an int parameter of /recalibrator
   ros_helper.py feed                                                a scripted stream of bad input (see `feed`)
+  ros_helper.py watch OUT.json SECONDS                              as listen, plus every diagnostics status
+  ros_helper.py stream FRAMES RATE W H                              nominal info + moving synthetic frames
 
 `listen` rewrites OUT.json after every message (the test polls it) and optionally keeps publishing a nominal
 /camera/camera_info at 5 Hz.
@@ -123,6 +125,101 @@ def feed(node) -> None:
     print(json.dumps({"done": True}))
 
 
+def watch(node, out: str, seconds: float) -> None:
+    """Like `listen`, but keeps every diagnostics status (level, message, a few counters), bounded to 2000."""
+    record: dict = {"infos": [], "diagnostics": []}
+
+    def dump():
+        tmp = out + ".tmp"
+        with open(tmp, "w") as f:
+            json.dump(record, f)
+        os.replace(tmp, out)
+
+    def on_info(m: CameraInfo):
+        record["infos"].append({"width": m.width, "height": m.height, "k": list(m.k)})
+        dump()
+
+    def on_diag(m: DiagnosticArray):
+        for s in m.status:
+            if "recalibrator" in s.name:
+                level = int.from_bytes(s.level, "little") if isinstance(s.level, bytes) else int(s.level)
+                record["diagnostics"] = (record["diagnostics"] + [{"level": level, "message": s.message,
+                                                                   **{kv.key: kv.value for kv in s.values}}])[-2000:]
+                dump()
+
+    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    node.create_subscription(CameraInfo, "/camera/camera_info_calibrated", on_info, latched)
+    node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 100)
+    dump()
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        rclpy.spin_once(node, timeout_sec=0.1)
+
+
+def stream(node, frames: int, rate: float, w: int, h: int) -> None:
+    """A nominal camera_info and `frames` moving synthetic frames (turns, looped with increasing stamps)."""
+    from rclpy.qos import qos_profile_sensor_data
+    from sensor_msgs.msg import Image
+
+    from selfcal_ros.data.synthetic import generate
+
+    seq = generate("turns", frames=min(frames, 20), seed=0, width=w, height=h)
+    K = seq.K_nominal
+    info_pub = node.create_publisher(CameraInfo, "/camera/camera_info", qos_profile_sensor_data)
+    img_pub = node.create_publisher(Image, "/camera/image_raw", qos_profile_sensor_data)
+    deadline = time.monotonic() + 30
+    while img_pub.get_subscription_count() == 0 and time.monotonic() < deadline:
+        rclpy.spin_once(node, timeout_sec=0.1)
+    info = info_msg(w, h, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+    t0 = time.monotonic()
+    for i in range(frames):
+        info_pub.publish(info)
+        img_pub.publish(image_msg(seq.images[i % len(seq.images)], 100.0 + i / rate))
+        time.sleep(max(0.0, t0 + (i + 1) / rate - time.monotonic()))
+    print(json.dumps({"sent": frames}))
+
+
+# -- in-process helpers (imported by the reliability tests; not used by the commands above) -------------------
+
+def image_msg(img, t: float, encoding: str = "rgb8", frame_id: str = "cam"):
+    """(H, W, C) uint8 array -> sensor_msgs/Image at stamp t (s); bgr8 swaps the channels, mono8 takes one."""
+    import numpy as np
+    from sensor_msgs.msg import Image
+
+    arr = {"bgr8": lambda a: a[..., ::-1], "mono8": lambda a: a[..., :1]}.get(encoding, lambda a: a)(img)
+    arr = np.ascontiguousarray(arr)
+    m = Image(width=arr.shape[1], height=arr.shape[0], encoding=encoding, step=arr.shape[1] * arr.shape[2])
+    m.data = arr.tobytes()
+    m.header.frame_id = frame_id
+    ns = int(round(t * 1e9))
+    m.header.stamp.sec, m.header.stamp.nanosec = ns // 10**9, ns % 10**9
+    return m
+
+
+def in_process_node(context, params: dict, start: bool = True, threads: bool = False):
+    """A RecalibratorNode in this process on `context`, with every CameraInfo it publishes on the calibrated
+    topic recorded in node.sent (the DDS side is covered by the live tests)."""
+    from rclpy.parameter import Parameter
+
+    from selfcal_ros.node import CALIBRATED_TOPIC, RecalibratorNode
+
+    node = RecalibratorNode(context=context, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
+    node.sent = []
+    create = node.create_publisher
+
+    def create_publisher(msg_type, topic, *args, **kwargs):
+        pub = create(msg_type, topic, *args, **kwargs)
+        if topic == CALIBRATED_TOPIC:
+            publish = pub.publish
+            pub.publish = lambda m: (node.sent.append(m), publish(m))[-1]
+        return pub
+
+    node.create_publisher = create_publisher
+    if start:
+        node.start(threads=threads)
+    return node
+
+
 def main() -> None:
     rclpy.init()
     node = rclpy.create_node("test_helper")
@@ -145,6 +242,10 @@ def main() -> None:
         print(json.dumps({"success": r.successful, "message": r.reason}))
     elif cmd == "feed":
         feed(node)
+    elif cmd == "watch":
+        watch(node, sys.argv[2], float(sys.argv[3]))
+    elif cmd == "stream":
+        stream(node, int(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5]))
     elif cmd == "set":
         w, h, *k = [float(x) for x in sys.argv[2:8]]
         call(node, SetCameraInfo, "/set_camera_info", SetCameraInfo.Request(camera_info=info_msg(int(w), int(h), *k)))

@@ -25,8 +25,5 @@ def test_live_node_publishes_a_better_calibration_at_image_resolution(ros_env, t
     assert r["published"] >= 1
     assert r["rounds"] > 0 and r["reason"]               # /diagnostics carried rounds and the gate's reason
     assert "calibrated" in out.stdout and "truth" in out.stdout
-    if not abs(r["error"]["fx_pct"]) < abs(r["nominal_error"]["fx_pct"]):
-        # Known gap (issue 6 open): with the weak bundled model the gate usually holds at the nominal; some live
-        # runs accept a better fx, some do not. Reported as xfail, never as a pass.
-        pytest.xfail(f"fx error {r['error']['fx_pct']:.2f} % not below the nominal's "
-                     f"{r['nominal_error']['fx_pct']:.2f} % (gate: {r['reason']})")
+    # the calibrated K beats the nominal on fx (the gate accepted something better than the 15 % wrong start)
+    assert abs(r["error"]["fx_pct"]) < abs(r["nominal_error"]["fx_pct"]), (r["error"], r["reason"])

@@ -42,8 +42,6 @@ def replay(bag: Path, tmp: Path, *extra: str) -> dict:
     return r
 
 
-@pytest.mark.xfail(strict=True, reason="known gap (issue 6 open): the bundled model's pose net (179 CPU training steps) "
-                   "is too weak; the gate holds at the nominal. Passes with true depth+pose (test_calibrator.py)")
 def test_turns_recalibrate_a_15_percent_wrong_nominal(tmp_path):
     r = replay(synth(tmp_path, "turns", 60), tmp_path, "--params", SYNTH)
     assert abs(r["initial_error"]["fx_pct"]) == pytest.approx(15.0, abs=0.01)

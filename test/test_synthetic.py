@@ -135,8 +135,10 @@ def test_default_K_and_nominal_error():
                                [721.5377 * 640 / 1242, 721.5377 * 192 / 375, 609.5593 * 640 / 1242,
                                 172.8540 * 192 / 375])
     seq = generate("stationary", frames=1, seed=4, width=64, height=32, nominal_error=0.05)
-    ratio = [seq.K_nominal[i, j] / seq.K[i, j] for i, j in ((0, 0), (1, 1), (0, 2), (1, 2))]
-    np.testing.assert_allclose(np.abs(np.array(ratio) - 1), 0.05, rtol=1e-9)
+    ratio = np.array([seq.K_nominal[i, j] / seq.K[i, j] for i, j in ((0, 0), (1, 1), (0, 2), (1, 2))])
+    # focal error on fx and fy alike (the pixel aspect is kept), principal point a fifth of it
+    np.testing.assert_allclose(np.abs(ratio - 1), [0.05, 0.05, 0.01, 0.01], rtol=1e-9)
+    assert ratio[0] == pytest.approx(ratio[1])
     assert np.allclose(generate("stationary", 1, 4, 64, 32).K_nominal, seq.K)
 
 

@@ -15,6 +15,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--params", metavar="FILE", help="node parameter YAML (e.g. launch_configs/synthetic.yaml)")
     p.add_argument("--model", metavar="CKPT", help="checkpoint (default: model_path of --params, else the bundled one)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), help="override the device parameter")
+    p.add_argument("--camera-model", choices=("pinhole", "ucm", "eucm", "ds"),
+                   help="override the camera_model parameter: a fisheye (ucm, eucm, ds) for a bag whose camera_info "
+                   "is equidistant")
     p.add_argument("-q", "--quiet", action="store_true", help="no per-round log")
     p.set_defaults(func=run)
 
@@ -28,6 +31,8 @@ def run(args: argparse.Namespace) -> int:
         params["model_path"] = check_value("model_path", args.model)
     if args.device:
         params["device"] = args.device
+    if args.camera_model:
+        params["camera_model"] = check_value("camera_model", args.camera_model)
     log = None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
     report = replay(args.bag, params, log=log)
     write_report(report, args.report)
@@ -43,6 +48,9 @@ def run(args: argparse.Namespace) -> int:
         print("truth   " + "  ".join(f"{k} {v:8.2f}" for k, v in report["truth"].items()))
     if err:
         print(f"error   fx {err['fx_pct']:+.2f} %  fy {err['fy_pct']:+.2f} %  cx {err['cx_px']:+.2f} px  "
-              f"cy {err['cy_px']:+.2f} px")
+              f"cy {err['cy_px']:+.2f} px" + "".join(f"  {k[:-4]} {v:+.4f}" for k, v in err.items()
+                                                    if k.endswith("_abs")))
+    if report.get("equidistant"):
+        print(f"published as equidistant K, D: fit RMS {report['equidistant']['fit_rms_px']:.3f} px")
     print(f"last decision: {report['reason']}")
     return 0

@@ -23,26 +23,42 @@ import cv2
 import numpy as np
 import torch
 
-from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.camera import CameraModel, PinholeCamera, get_camera_model
+from selfcal_ros.core.fisheye_camera import FisheyeCamera, lens_mask_from_max
+from selfcal_ros.core.fisheye_pose import pnp_pose_model, rotation_rates_model
 from selfcal_ros.core.gate import PARAM_NAMES, ConfidenceGate, GateConfig, GateDecision, observability
-from selfcal_ros.core.geometry import pose_from_axisangle_translation, warp
-from selfcal_ros.core.keyframes import Keyframe, KeyframeSelector, Triplet, TripletBuffer, rotation_rates
+from selfcal_ros.core.geometry import pixel_grid, pose_from_axisangle_translation, warp, warp_model
+from selfcal_ros.core.keyframes import (Keyframe, KeyframeSelector, Triplet, TripletBuffer, frame_problem,
+                                        rotation_rates)
 from selfcal_ros.core.losses import min_reprojection, photometric
 from selfcal_ros.core.networks import IntrinsicNet
+from selfcal_ros.core.pose_init import pnp_pose
 from selfcal_ros.errors import UserError
 
 DepthFn = Callable[[torch.Tensor], torch.Tensor]  # (B, 3, h, w) in [0, 1] -> (B, 1, h, w) z-depth
+# A pinhole K, or a fisheye camera (ucm / eucm / ds) with its native parameters; both at one image size.
+Camera = PinholeCamera | FisheyeCamera
 
 
 @dataclass(frozen=True)
 class CalibratorConfig:
     net_width: int = 320
     net_height: int = 96
+    camera_model: str = "pinhole"       # pinhole | ucm | eucm | ds (a fisheye: range depth, image-circle mask)
+    # Fisheye shape parameters learn at lr_intrinsics x this. Why: fx and the shape trade against each other (DS:
+    # the axial focal length is fx / (1 + xi)), so at one rate the first steps split a focal error between them
+    # and then crawl back along that flat valley (measured, true depth and pose, DS 256x192: fx 3.3 % off after
+    # 132 steps at 1x, 0.8 % at 0.1x). The shape is a property of the lens design, the nominal's is usually close.
+    lr_shape_scale: float = 0.1
     steps_per_round: int = 10
     triplets_per_step: int = 4
     buffer_size: int = 64
     lr_intrinsics: float = 1e-2
     lr_pose: float = 1e-4
+    pose_refine: bool = True
+    lr_pose_refine: float = 1e-4
+    ab_pose_steps: int = 20
+    min_principal_point_fov_deg: float = 40.0
     min_keyframe_motion_px: float = 1.0
     max_time_gap_s: float = 0.5
     aspect_tie: bool = True
@@ -63,18 +79,18 @@ class CalibratorConfig:
 
 @dataclass(frozen=True)
 class Estimate:
-    """One round's outcome. Cameras are at the incoming image size."""
+    """One round's outcome. Cameras are at the incoming image size (PinholeCamera, or FisheyeCamera for a fisheye)."""
     round: int
     stamp: float                        # newest keyframe in the buffer when the round ran
-    camera: PinholeCamera               # aggregated candidate (median over recent rounds)
-    raw: PinholeCamera                  # this round's own estimate
+    camera: Camera                      # aggregated candidate (median over recent rounds)
+    raw: Camera                         # this round's own estimate
     loss: float                         # mean training photometric loss of the round
     loss_published: float | None        # A/B on held-out triplets (None when the gate stopped before the test)
     loss_candidate: float | None
     excitation: dict[str, float]        # deg per keyframe step: per parameter, plus "yaw" and "pitch"
     observable: dict[str, bool]
     decision: GateDecision
-    published: PinholeCamera            # what is published after this round
+    published: Camera                   # what is published after this round
 
     @property
     def accepted(self) -> bool:
@@ -102,22 +118,38 @@ def identity_loss(frames: torch.Tensor) -> torch.Tensor:
 
 
 def photometric_loss(frames: torch.Tensor, depth: torch.Tensor, T_prev: torch.Tensor, T_next: torch.Tensor,
-                     K: torch.Tensor, identity: torch.Tensor | None = None, reduce: bool = True) -> torch.Tensor:
+                     K: torch.Tensor, identity: torch.Tensor | None = None, reduce: bool = True,
+                     model: CameraModel | None = None, lens: torch.Tensor | None = None) -> torch.Tensor:
     """Monodepth2's min-reprojection loss with auto-masking at one scale.
 
     frames (B, 3, 3, h, w) [prev, cur, next], depth (B, 1, h, w) of cur, T_prev / T_next (B, 4, 4) = T_src_cur,
     K (B, 3, 3), identity (B, 2, h, w) from `identity_loss` (cached by the caller; computed when None)
-    -> scalar (reduce) or (B,) per-triplet loss."""
+    -> scalar (reduce) or (B,) per-triplet loss.
+    With `model` (a fisheye CameraModel) K is that model's parameters (B, P), depth is the range along the ray,
+    and lens (1, 1, h, w) bool is the image circle: samples must land inside the source's circle, and only
+    target pixels inside it (and inside the model's image domain) count."""
     tgt = frames[:, 1]
     ident = identity if identity is not None else identity_loss(frames)
     ident = [ident[:, 0:1], ident[:, 1:2]]
+    inside = None
+    if model is not None:
+        b, _, h, w = tgt.shape
+        pix = pixel_grid(h, w, K.dtype, K.device).expand(b, 2, h * w)
+        inside = model.unproject_valid(pix, K.detach()).reshape(b, 1, h, w)
+        inside = inside & lens if lens is not None else inside
     rep, valid = [], []
     for src, T in ((frames[:, 0], T_prev), (frames[:, 2], T_next)):
-        warped, ok = warp(src, depth, T, K)
+        if model is None:
+            warped, ok = warp(src, depth, T, K)
+        else:
+            warped, ok = warp_model(src, depth, T, model, K, src_valid=lens)
+            ok = ok & inside
         rep.append(photometric(warped, tgt))
         valid.append(ok)
     # noise=0: no global RNG draw, so rounds are deterministic and an A/B compares like with like.
     loss, _, weight = min_reprojection(rep, ident, valid, noise=0.0)
+    if inside is not None:
+        weight = weight * inside.to(weight.dtype)   # the black outside the image circle never votes
     per = (loss * weight).sum((1, 2, 3)) / weight.sum((1, 2, 3)).clamp(min=1.0)
     return per.mean() if reduce else per
 
@@ -128,8 +160,8 @@ class OnlineCalibrator:
     model: a SelfCalModel (its depth net and pose net are used; its own IntrinsicNet is not: K starts from
     `nominal` / `start`). depth_fn replaces the depth net (e.g. an onnxruntime runner)."""
 
-    def __init__(self, model: torch.nn.Module, nominal: PinholeCamera, config: CalibratorConfig | None = None,
-                 start: PinholeCamera | None = None, device: str | torch.device = "cpu",
+    def __init__(self, model: torch.nn.Module, nominal: Camera, config: CalibratorConfig | None = None,
+                 start: Camera | None = None, device: str | torch.device = "cpu",
                  depth_fn: DepthFn | None = None) -> None:
         cfg = config or CalibratorConfig()
         if cfg.net_width == 0 or cfg.net_height == 0:  # 0: the size the checkpoint was trained at
@@ -144,6 +176,15 @@ class OnlineCalibrator:
             p.requires_grad_(False)
         self._depth_fn = depth_fn
         self._decoder0 = copy.deepcopy(model.pose_net.decoder.state_dict())
+        # Fisheye: the model warps, depth is the range, and the image circle is measured from the keyframes
+        # (running maximum brightness at the net size: fixed in the image, unlike a circle derived from a K estimate).
+        self.camera_model: CameraModel = get_camera_model(cfg.camera_model)
+        self.fisheye = cfg.camera_model != "pinhole"
+        self._lit: torch.Tensor | None = None       # (h, w) max over keyframes of the brightest channel, [0, 1]
+        self._lit_count = 0
+        self._lens: tuple[int, torch.Tensor] | None = None
+        for cam in (nominal, start):
+            self._check_camera(cam)
         self.nominal = nominal
         self.image_size: tuple[int, int] | None = None  # (width, height) of the incoming images
         self.published = start or nominal
@@ -164,20 +205,39 @@ class OnlineCalibrator:
         self._reset_learning(self.published)
 
     # -- state ---------------------------------------------------------------------------------------------
-    def _reset_learning(self, start: PinholeCamera) -> None:
+    def _check_camera(self, cam: Camera | None) -> None:
+        """UserError unless `cam` is of the configured camera model (None passes)."""
+        got = "pinhole" if isinstance(cam, PinholeCamera) else getattr(cam, "model", None)
+        if cam is not None and got != self.config.camera_model:
+            raise UserError(f"camera_model {self.config.camera_model} needs a {self.config.camera_model} camera, got "
+                            f"{got}" + (" (convert an equidistant camera_info with fisheye_camera.camera_from_info)"
+                                        if self.fisheye else ""))
+
+    @property
+    def param_names(self) -> tuple[str, ...]:
+        """fx, fy, cx, cy, then the fisheye model's shape parameters."""
+        return self.camera_model.param_names
+
+    def _reset_learning(self, start: Camera) -> None:
         """Fresh IntrinsicNet at `start`, pose decoder back to the checkpoint, new optimiser and RNG."""
         cfg = self.config
         self.model.pose_net.decoder.load_state_dict(self._decoder0)
         self.decoder = self.model.pose_net.decoder
         for p in self.decoder.parameters():
             p.requires_grad_(True)
-        self.intrinsics = IntrinsicNet(cfg.net_width, cfg.net_height, "pinhole", start,
+        self.intrinsics = IntrinsicNet(cfg.net_width, cfg.net_height, cfg.camera_model, start,
                                        aspect_tie=cfg.aspect_tie).to(self.device)
+        self.held_axes = narrow_axes(start, cfg.min_principal_point_fov_deg) if not self.fisheye else ()
+        if self.held_axes:
+            self.intrinsics.set_frozen(self.held_axes)
+        shape = [self.intrinsics.raw[n] for n in self.intrinsics.names[len(PARAM_NAMES):]]
         self.optimizer = torch.optim.Adam([
-            {"params": self.intrinsics.trainable_parameters(), "lr": cfg.lr_intrinsics},
-            {"params": list(self.decoder.parameters()), "lr": cfg.lr_pose}])
+            {"params": [p for p in self.intrinsics.trainable_parameters() if all(p is not q for q in shape)],
+             "lr": cfg.lr_intrinsics},
+            {"params": list(self.decoder.parameters()), "lr": cfg.lr_pose}]
+            + ([{"params": shape, "lr": cfg.lr_intrinsics * cfg.lr_shape_scale}] if shape else []))
         self.rng = np.random.default_rng(cfg.seed)
-        self.round_estimates: deque[PinholeCamera] = deque(maxlen=cfg.aggregate_rounds)
+        self.round_estimates: deque[Camera] = deque(maxlen=cfg.aggregate_rounds)
         self.gate.reset()
 
     def pop_events(self) -> list[str]:
@@ -187,8 +247,9 @@ class OnlineCalibrator:
             self._events.clear()
         return out
 
-    def reset(self, nominal: PinholeCamera | None = None) -> None:
+    def reset(self, nominal: Camera | None = None) -> None:
         """Back to the nominal K (optionally a new one): the learning restarts, the buffer is kept."""
+        self._check_camera(nominal)
         with self._round_lock, self._lock:
             if nominal is not None:
                 self.nominal = nominal
@@ -196,13 +257,14 @@ class OnlineCalibrator:
             self.published = self._at_image_size(self.nominal)
             self._reset_learning(self.published)
 
-    def set_nominal(self, nominal: PinholeCamera) -> None:
+    def set_nominal(self, nominal: Camera) -> None:
         """A new nominal for the plausibility bounds only (the published K and the learning are kept)."""
+        self._check_camera(nominal)
         with self._lock:
             self.nominal = nominal
             self.gate.nominal = nominal
 
-    def set_reference(self, camera: PinholeCamera) -> None:
+    def set_reference(self, camera: Camera) -> None:
         """An external calibration becomes the published K, the nominal the bounds refer to, and the start."""
         self.reset(camera)
 
@@ -220,8 +282,10 @@ class OnlineCalibrator:
             self.buffer.capacity, self.buffer.max_gap_s = self.config.buffer_size, self.config.max_time_gap_s
             self.optimizer.param_groups[0]["lr"] = self.config.lr_intrinsics
             self.optimizer.param_groups[1]["lr"] = self.config.lr_pose
+            if len(self.optimizer.param_groups) > 2:    # a fisheye's shape parameters
+                self.optimizer.param_groups[2]["lr"] = self.config.lr_intrinsics * self.config.lr_shape_scale
 
-    def _at_image_size(self, cam: PinholeCamera) -> PinholeCamera:
+    def _at_image_size(self, cam: Camera) -> Camera:
         if self.image_size is None or (cam.width, cam.height) == self.image_size:
             return cam
         return cam.scaled(*self.image_size)
@@ -245,6 +309,7 @@ class OnlineCalibrator:
                                         "K rescaled, buffer reset")
                     self.buffer.clear()
                     self.selector.reset()
+                self._lit = None
                 self.image_size = (w, h)
                 self.published = self._at_image_size(self.published)
                 self.gate.reset()
@@ -256,6 +321,11 @@ class OnlineCalibrator:
             elif self._last_stamp is not None and stamp == self._last_stamp:
                 return False  # a repeated message
             self._last_stamp = stamp
+        problem = frame_problem(image)
+        if problem is not None:
+            with self._lock:
+                self._events.append(f"frame at {stamp:.3f} s skipped: {problem}")
+            return False
         tensor, grey = to_net_tensor(image, cfg.net_width, cfg.net_height)
         with self._lock:
             keep, _motion = self.selector.offer(grey)
@@ -265,9 +335,16 @@ class OnlineCalibrator:
             self._kf_index += 1
             prev = self._last_kf_grey
             self._last_kf_grey = grey
-            K_net = self.published.scaled(cfg.net_width, cfg.net_height).K
+            cam_net = self.published.scaled(cfg.net_width, cfg.net_height)
+            if self.fisheye:
+                lit = tensor.amax(0)
+                self._lit = lit if self._lit is None else torch.maximum(self._lit, lit)
+                self._lit_count += 1
         if prev is not None and prev.shape == grey.shape:
-            kf.geo_rot = rotation_rates(prev, grey, K_net)
+            if self.fisheye:
+                kf.geo_rot = rotation_rates_model(prev, grey, cam_net, self._lens_numpy())
+            else:
+                kf.geo_rot = rotation_rates(prev, grey, cam_net.K)
         with self._lock:
             if depth is not None:
                 d = cv2.resize(depth.astype(np.float32), (cfg.net_width, cfg.net_height), interpolation=cv2.INTER_NEAREST)
@@ -299,6 +376,7 @@ class OnlineCalibrator:
         for i, t in enumerate(todo):
             t.depth = known[i] if known[i] is not None else depth[i]
             t.cache["identity"] = ident[i]
+
         # Pose encoder on the temporally ordered pairs (prev, cur) and (cur, next); the decoder reads the last map.
         pairs = torch.cat([torch.stack([torch.cat([t.frames[0].image, t.frames[1].image]) for t in todo]),
                            torch.stack([torch.cat([t.frames[1].image, t.frames[2].image]) for t in todo])])
@@ -312,14 +390,83 @@ class OnlineCalibrator:
                 t.cache["T"] = tuple(torch.from_numpy(np.linalg.inv(poses[j]) @ poses[1]).float().to(self.device)
                                      for j in (0, 2))
 
-    def _poses(self, batch: list[Triplet]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """-> T_prev_cur (B, 4, 4), T_next_cur (B, 4, 4), axis-angle of both pairs (B, 2, 3) in temporal order."""
+    def _net_motion(self, batch: list[Triplet]) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> axis-angle (2B, 3) and translation (2B, 3) from the pose decoder: rows [:B] (prev, cur), [B:] (cur, next)."""
         f0 = torch.stack([t.cache["feat"][0] for t in batch])
         f1 = torch.stack([t.cache["feat"][1] for t in batch])
         aa, tr = self.decoder([torch.cat([f0, f1])])
-        aa, tr = aa[:, 0], tr[:, 0]
+        return aa[:, 0], tr[:, 0]
+
+    def _initial_motion(self, batch: list[Triplet], camera: Camera) -> torch.Tensor:
+        """(B, 2, 6) rows [T_cur_prev, T_next_cur] as (axis-angle, translation): PnP at `camera`'s K where it
+        succeeds (see pose_init: the pose net's guess is a poor start), else the pose net. A fisheye's PnP runs on
+        its rays (fisheye_pose.pnp_pose_model), with `camera`'s model unprojecting the tracked corners."""
+        with torch.no_grad():
+            aa, tr = self._net_motion(batch)
         n = len(batch)
-        # The net maps the earlier frame into the later one: (prev, cur) -> T_cur_prev (invert), (cur, next) -> T_next_cur.
+        m = torch.stack([torch.cat([aa[:n], tr[:n]], 1), torch.cat([aa[n:], tr[n:]], 1)], 1)
+        if self.fisheye:
+            cam_net, lens = camera.scaled(self.config.net_width, self.config.net_height), self._lens_numpy()
+
+            def solve(grey_tgt: np.ndarray, grey_src: np.ndarray, depth: np.ndarray):
+                return pnp_pose_model(grey_tgt, grey_src, depth, cam_net, lens)
+        else:
+            K_net = self._net_camera(camera).cpu().numpy().astype(np.float64)
+
+            def solve(grey_tgt: np.ndarray, grey_src: np.ndarray, depth: np.ndarray):
+                return pnp_pose(grey_tgt, grey_src, depth, K_net)
+        for i, t in enumerate(batch):
+            geo = self._pnp_motion(t, solve)
+            if geo is not None:
+                m[i] = geo.to(m)
+        return m
+
+    def _refined_motion(self, batch: list[Triplet]) -> torch.Tensor:
+        """(B, 2, 6) free motion parameters of each triplet (test-time pose refinement), created on first use.
+
+        Why: the pose net's rotation error trades directly against fx (image shift ~ fx * yaw), so a biased net
+        biases K; free per-triplet poses optimised jointly with the shared K leave K to the image evidence of many
+        triplets. Each triplet carries (2, 6) parameters and a tiny Adam of its own (triplets come and go)."""
+        new = [t for t in batch if "motion" not in t.cache]
+        if new:
+            for t, m in zip(new, self._initial_motion(new, self.published)):
+                m = m.clone().requires_grad_(True)
+                t.cache["motion"] = m
+                t.cache["motion_opt"] = torch.optim.Adam([m], lr=self.config.lr_pose_refine)
+        return torch.stack([t.cache["motion"] for t in batch])
+
+    @staticmethod
+    def _pnp_motion(t: Triplet, solve: Callable[[np.ndarray, np.ndarray, np.ndarray], Any]) -> torch.Tensor | None:
+        """(2, 6) motion rows [T_cur_prev, T_next_cur] as (axis-angle, translation) from PnP, or None.
+
+        solve(grey_tgt, grey_src, depth_tgt) -> T_src_tgt as (rotation vector, translation), or None."""
+        if "grey" not in t.cache:
+            t.cache["grey"] = [(f.image.mean(0) * 255.0).round().byte().cpu().numpy() for f in t.frames]
+        grey = t.cache["grey"]
+        depth = t.depth[0].detach().cpu().numpy()
+        prev = solve(grey[1], grey[0], depth)   # T_prev_cur
+        nxt = solve(grey[1], grey[2], depth)    # T_next_cur
+        if prev is None or nxt is None:
+            return None
+        R_prev = cv2.Rodrigues(prev[0])[0]
+        row0 = np.concatenate([-prev[0], -R_prev.T @ prev[1]])  # inverse: T_cur_prev
+        row1 = np.concatenate([nxt[0], nxt[1]])
+        return torch.from_numpy(np.stack([row0, row1])).float()
+
+    def _poses(self, batch: list[Triplet], motion: torch.Tensor | None = None
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """-> T_prev_cur (B, 4, 4), T_next_cur (B, 4, 4), axis-angle of both pairs (B, 2, 3) in temporal order.
+
+        motion (B, 2, 6): explicit motion rows; default the refined ones (pose_refine) or the pose net's."""
+        if motion is None and self.config.pose_refine:
+            motion = self._refined_motion(batch)
+        if motion is None:
+            aa, tr = self._net_motion(batch)
+        else:
+            aa = torch.cat([motion[:, 0, :3], motion[:, 1, :3]])
+            tr = torch.cat([motion[:, 0, 3:], motion[:, 1, 3:]])
+        n = len(batch)
+        # Row 0 maps the earlier frame into the later one, (prev, cur) -> T_cur_prev: invert; row 1 is T_next_cur.
         T_prev = pose_from_axisangle_translation(aa[:n], tr[:n], invert=True)
         T_next = pose_from_axisangle_translation(aa[n:], tr[n:])
         fixed = [i for i, t in enumerate(batch) if "T" in t.cache]
@@ -340,20 +487,105 @@ class OnlineCalibrator:
                 torch.stack([t.cache["identity"] for t in batch]))
 
     # -- learning --------------------------------------------------------------------------------------------
-    def _net_camera(self, cam: PinholeCamera) -> torch.Tensor:
+    def _net_camera(self, cam: Camera) -> torch.Tensor:
         return torch.from_numpy(cam.scaled(self.config.net_width, self.config.net_height).K).float().to(self.device)
 
-    @torch.no_grad()
-    def held_out_loss(self, camera: PinholeCamera, held: list[Triplet] | None = None) -> float:
-        """Photometric loss of `camera` (any size) on held-out triplets, with the frozen depth and current poses."""
-        held = held if held is not None else self.buffer.held_out(self.config.holdout_triplets)
+    def _net_tensor(self, cam: Camera, n: int) -> torch.Tensor:
+        """What photometric_loss takes for `cam` at the net size: K (n, 3, 3), or a fisheye's parameters (n, P)."""
+        if not self.fisheye:
+            return self._net_camera(cam).expand(n, 3, 3)
+        p = cam.scaled(self.config.net_width, self.config.net_height).tensor(torch.float32)
+        return p.to(self.device).expand(n, -1)
+
+    def _learned(self, n: int) -> torch.Tensor:
+        """The IntrinsicNet's current camera as photometric_loss takes it (differentiable): (n, 3, 3) or (n, P)."""
+        return self.intrinsics().expand(n, 3, 3) if not self.fisheye else self.intrinsics.values()[None].expand(n, -1)
+
+    def _lens_mask(self) -> torch.Tensor | None:
+        """(1, 1, h, w) bool image circle at the net size from the keyframes so far (fisheye); None for pinhole."""
+        if not self.fisheye:
+            return None
+        cfg = self.config
+        with self._lock:
+            lit, count = self._lit, self._lit_count
+        if self._lens is None or self._lens[0] != count:
+            mask = (lens_mask_from_max(lit * 255.0) if lit is not None
+                    else torch.ones(cfg.net_height, cfg.net_width, dtype=torch.bool))
+            self._lens = (count, mask.reshape(1, 1, cfg.net_height, cfg.net_width).to(self.device))
+        return self._lens[1]
+
+    def _lens_numpy(self) -> np.ndarray | None:
+        lens = self._lens_mask()
+        return None if lens is None else lens[0, 0].cpu().numpy()
+
+    def _loss_kw(self) -> dict[str, Any]:
+        """photometric_loss's camera-model arguments: none for pinhole; the model and the image circle for a fisheye."""
+        return {"model": self.camera_model, "lens": self._lens_mask()} if self.fisheye else {}
+
+    def _camera(self, values: dict[str, float], width: int, height: int) -> Camera:
+        """A camera of the configured model from parameter values (a fisheye's shape kept inside its open domain)."""
+        if not self.fisheye:
+            return PinholeCamera(width, height, **{n: values[n] for n in PARAM_NAMES})
+        v = dict(values)
+        for n in self.camera_model.shape_names:
+            lo, hi = self.camera_model.shape_domain[n]
+            v[n] = min(max(v[n], lo + 1e-6), hi - 1e-6)
+        return FisheyeCamera.from_dict(self.config.camera_model, width, height, v, self.intrinsics.fov_deg)
+
+    def held_out_loss(self, camera: Camera, held: list[Triplet] | None = None) -> float:
+        """Photometric loss of `camera` (any size) on held-out triplets, with the frozen depth.
+
+        With pose_refine, the poses are first fitted to *this* camera (PnP start at its K, then ab_pose_steps of
+        pose-only refinement): a K is judged with the poses that suit it, so the A/B cannot favour the K that the
+        training poses were co-tuned with."""
+        cfg = self.config
+        held = held if held is not None else self.buffer.held_out(cfg.holdout_triplets)
         if not held:
             return float("nan")
         self._fill_caches(held)
         frames, depth, ident = self._stack(held)
-        T_prev, T_next, _ = self._poses(held)
-        K = self._net_camera(camera).expand(len(held), 3, 3)
-        return float(photometric_loss(frames, depth, T_prev, T_next, K, ident))
+        K = self._net_tensor(camera, len(held))
+        kw = self._loss_kw()
+        motion = None
+        if cfg.pose_refine:
+            motion = self._initial_motion(held, camera).requires_grad_(True)
+            opt = torch.optim.Adam([motion], lr=cfg.lr_pose_refine)
+            free = any("T" not in t.cache for t in held)     # known poses (sensor, ground truth) are not refitted
+            for _ in range(cfg.ab_pose_steps if free else 0):
+                T_prev, T_next, _ = self._poses(held, motion)
+                loss = photometric_loss(frames, depth, T_prev, T_next, K, ident, **kw)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+        with torch.no_grad():
+            T_prev, T_next, _ = self._poses(held, None if motion is None else motion.detach())
+            return float(photometric_loss(frames, depth, T_prev, T_next, K, ident, **kw))
+
+    def _snapshot(self) -> dict[str, Any]:
+        """The learning state a diverged round rolls back to (K, pose decoder, optimiser)."""
+        return copy.deepcopy({"intrinsics": self.intrinsics.state_dict(), "decoder": self.decoder.state_dict(),
+                              "optimizer": self.optimizer.state_dict()})
+
+    def _diverged(self, snapshot: dict[str, Any], step: int, batch: list[Triplet], stamp: float) -> Estimate:
+        """A non-finite loss: restore the state from before the round, forget the batch's poses, hold."""
+        self.intrinsics.load_state_dict(snapshot["intrinsics"])
+        self.decoder.load_state_dict(snapshot["decoder"])
+        self.optimizer.load_state_dict(snapshot["optimizer"])
+        for t in batch:
+            t.cache.pop("motion", None)
+            t.cache.pop("motion_opt", None)
+        with self._lock:
+            # A target whose depth itself is not finite (a failing depth backend) would diverge every round.
+            self.buffer.discard([t for t in batch if not bool(torch.isfinite(t.depth).all())])
+            self.rounds += 1
+            published = self.published
+            reason = (f"hold: diverged (non-finite loss or gradient at step {step + 1} of the round); learning state rolled back, "
+                      f"{_fmt_cam(published)} kept")
+            self._events.append(reason)
+            none = {n: False for n in self.param_names}
+            decision = GateDecision(False, reason, 0.0, published, published, none)
+            return Estimate(self.rounds, stamp, published, published, float("nan"), None, None, {}, none,
+                            decision, published)
 
     def run_round(self) -> Estimate:
         """steps_per_round fine-tuning steps, then the gate. Raises RuntimeError when not ready()."""
@@ -370,27 +602,39 @@ class OnlineCalibrator:
             stamp = self.buffer.triplets[-1].frames[2].stamp
             self.keyframes_since_round = 0
         self._fill_caches(train + held)
+        kw = self._loss_kw()
+        snapshot = self._snapshot()
         losses, values, rots = [], [], []
         for step in range(cfg.steps_per_round):
             idx = self.rng.choice(len(train), size=cfg.triplets_per_step, replace=len(train) < cfg.triplets_per_step)
             batch = [train[i] for i in idx]
             frames, depth, ident = self._stack(batch)
             T_prev, T_next, rot = self._poses(batch)
-            K = self.intrinsics().expand(len(batch), 3, 3)
-            loss = photometric_loss(frames, depth, T_prev, T_next, K, ident)
+            K = self._learned(len(batch))
+            loss = photometric_loss(frames, depth, T_prev, T_next, K, ident, **kw)
+            if not torch.isfinite(loss):
+                return self._diverged(snapshot, step, batch, stamp)
             self.optimizer.zero_grad(set_to_none=True)
+            motion_opts = [t.cache["motion_opt"] for t in batch if "motion_opt" in t.cache] if cfg.pose_refine else []
+            for o in motion_opts:
+                o.zero_grad(set_to_none=True)
             loss.backward()
+            if not all(bool(torch.isfinite(p.grad).all()) for p in self.intrinsics.trainable_parameters()
+                       if p.grad is not None):
+                return self._diverged(snapshot, step, batch, stamp)
             self.optimizer.step()
+            for o in dict.fromkeys(motion_opts):  # a triplet drawn twice in a batch steps once
+                o.step()
             self.steps += 1
             losses.append(float(loss.detach()))
             rots.append(rot.detach().abs().reshape(-1, 3).mean(0))
             if step >= cfg.steps_per_round // 2:
                 values.append(self.intrinsics.values().detach().double().cpu().numpy())
-        fx, fy, cx, cy = np.mean(values, axis=0)[:4]
-        raw = PinholeCamera(cfg.net_width, cfg.net_height, fx, fy, cx, cy)
+        names = self.param_names
+        raw = self._camera(dict(zip(names, np.mean(values, axis=0).tolist())), cfg.net_width, cfg.net_height)
         self.round_estimates.append(raw)
-        med = {n: float(np.median([getattr(c, n) for c in self.round_estimates])) for n in PARAM_NAMES}
-        net_candidate = PinholeCamera(cfg.net_width, cfg.net_height, **med)
+        med = {n: float(np.median([c.as_dict()[n] for c in self.round_estimates])) for n in names}
+        net_candidate = self._camera(med, cfg.net_width, cfg.net_height)
         # axis-angle components: x = pitch (y down, z forward), y = yaw.
         rate = torch.stack(rots).mean(0) * 180.0 / math.pi
         rates = {"yaw": float(rate[1]), "pitch": float(rate[0])}
@@ -401,21 +645,45 @@ class OnlineCalibrator:
             rates = {"yaw": min(rates["yaw"], float(g[1])), "pitch": min(rates["pitch"], float(g[0])),
                      "yaw_net": rates["yaw"], "pitch_net": rates["pitch"],
                      "yaw_geometry": float(g[1]), "pitch_geometry": float(g[0])}
-        obs = observability(rates, cfg.gate.min_excitation_deg, cfg.aspect_tie)
+        shape = names[len(PARAM_NAMES):]     # a fisheye's shape parameters: observed by any rotation, like cx, cy
+        obs = observability(rates, cfg.gate.min_excitation_deg, cfg.aspect_tie, shape)
+        obs = {**obs, **{n: False for n in self.held_axes}}  # held for a narrow field of view
         rot = math.hypot(rates["yaw"], rates["pitch"])
         excitation = {"fx": rates["yaw"], "fy": max(rates["pitch"], rates["yaw"]) if cfg.aspect_tie else rates["pitch"],
-                      "cx": rot, "cy": rot, **rates}
+                      "cx": rot, "cy": rot, **{n: rot for n in shape}, **rates}
         with self._lock:
             published = self.published
             size = self.image_size
-            candidate = net_candidate.scaled(*size)
-            decision = self.gate.decide(candidate, published, rates, lambda cam: self.held_out_loss(cam, held))
-            if decision.accepted:
+        candidate = net_candidate.scaled(*size)
+        # Outside the lock: the A/B test costs pose fits, and add_frame (the node's ingest) must not wait on it.
+        # published cannot change meanwhile: reset / set_reference wait for the round lock.
+        decision = self.gate.decide(candidate, published, rates, lambda cam: self.held_out_loss(cam, held))
+        with self._lock:
+            if decision.accepted and self.image_size == size:  # a size change meanwhile rescaled published
                 self.published = decision.camera
             self.rounds += 1
             return Estimate(self.rounds, stamp, candidate, raw.scaled(*size), float(np.mean(losses)),
                             decision.loss_published, decision.loss_candidate, excitation, obs, decision,
                             self.published)
+
+
+def narrow_axes(cam: PinholeCamera, min_fov_deg: float) -> tuple[str, ...]:
+    """Principal-point coordinates to hold: those whose axis spans less than `min_fov_deg` of field of view.
+
+    Why: with free poses a principal-point shift is nearly a rotation; only the perspective (second-order) part of
+    the flow tells them apart, and it grows with the squared field of view. On a KITTI-like 3.3:1 image (~81 deg
+    across, ~29 deg high) cy drifted from a 2.7 px error to +4..+7 px on synthetic turns while fx and cx converged,
+    so cy is held at its published value there (as SfM tools hold the principal point by default)."""
+    held = []
+    for name, c, f, size in (("cx", cam.cx, cam.fx, cam.width), ("cy", cam.cy, cam.fy, cam.height)):
+        fov = math.degrees(math.atan((c + 0.5) / f) + math.atan((size - 0.5 - c) / f))
+        if fov < min_fov_deg:
+            held.append(name)
+    return tuple(held)
+
+
+def _fmt_cam(cam: Camera) -> str:
+    return f"fx {cam.fx:.2f} fy {cam.fy:.2f} cx {cam.cx:.2f} cy {cam.cy:.2f}"
 
 
 def _rotvec(T: torch.Tensor) -> torch.Tensor:
@@ -469,7 +737,7 @@ def load_model(params: dict[str, Any]) -> LoadedModel:
     return LoadedModel(model, device, depth_fn, path)
 
 
-def calibrator_from_params(params: dict[str, Any], nominal: PinholeCamera, start: PinholeCamera | None = None,
+def calibrator_from_params(params: dict[str, Any], nominal: Camera, start: Camera | None = None,
                            loaded: LoadedModel | None = None) -> OnlineCalibrator:
     """The calibrator that the node and `selfcal replay` both run, configured from the parameter table."""
     loaded = loaded or load_model(params)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -15,7 +16,7 @@ import numpy as np
 import torch
 
 from selfcal_ros.core.fisheye import FISHEYE_MODELS, FisheyeModel, ray_angle
-from selfcal_ros.core.fisheye_fit import fit_equidistant, fit_from_equidistant
+from selfcal_ros.core.fisheye_fit import fit_equidistant, fit_from_equidistant, valid_rays
 from selfcal_ros.errors import UserError
 
 EQUIDISTANT = "equidistant"
@@ -139,9 +140,12 @@ class FisheyeCamera:
 
     # -- CameraInfo ----------------------------------------------------------------------------------------
     def equidistant(self, step: float | None = None) -> tuple[np.ndarray, np.ndarray, float]:
-        """Kannala-Brandt fit over the valid field of view: (K (3, 3), D (4,), RMS residual px)."""
+        """Kannala-Brandt fit over the valid field of view: (K (3, 3), D (4,), RMS residual px).
+
+        Cached per camera (the node publishes, persists and reports the same camera: one fit, not three)."""
         step = step or max(2.0, max(self.width, self.height) / 64)
-        return fit_equidistant(self.camera_model, self.tensor()[0], self.width, self.height, step, self.fov_deg)
+        K, D, rms = _equidistant_cached(self.model, self.width, self.height, self.params, self.fov_deg, float(step))
+        return K.copy(), D.copy(), rms
 
     def to_camera_info(self, frame_id: str = "", step: float | None = None) -> dict:
         """CameraInfo plain data, distortion_model "equidistant", K and D = (k1..k4) fitted to this model."""
@@ -216,26 +220,72 @@ class FisheyeCamera:
         return cls.from_camera_info(info, model, fov_deg)
 
 
+@lru_cache(maxsize=32)
+def _equidistant_cached(model: str, width: int, height: int, params: tuple[float, ...], fov_deg: float,
+                        step: float) -> tuple[np.ndarray, np.ndarray, float]:
+    p = torch.tensor(params, dtype=torch.float64)
+    return fit_equidistant(get_fisheye_model(model), p, width, height, step, fov_deg)
+
+
+def camera_from_info(info: dict, camera_model: str, fov_deg: float = DEFAULT_FOV_DEG) -> Any:
+    """The starting camera of `camera_model` from CameraInfo plain data: a PinholeCamera for pinhole (K as is),
+    else the fisheye model fitted to the `equidistant` camera_info (UserError for any other distortion model)."""
+    from selfcal_ros.core.camera import PinholeCamera
+
+    if camera_model == "pinhole":
+        return PinholeCamera.from_camera_info(info)
+    get_fisheye_model(camera_model)
+    return FisheyeCamera.from_camera_info(info, camera_model, fov_deg)
+
+
+def shape_distance_px(a: FisheyeCamera, b: FisheyeCamera, step: float | None = None) -> float:
+    """Largest pixel distance over a's valid field of view between the projections of the same rays with a's and
+    with b's shape parameters, both at a's fx, fy, cx, cy (b scaled to a's size): what the shape change alone does
+    to the image. Why pixels: shape parameters trade against each other (DS xi against alpha), so their own values
+    can wander while the image they describe stays put."""
+    if a.model != b.model:
+        raise UserError(f"cannot compare a {a.model} camera with a {b.model} one")
+    b = b.scaled(a.width, a.height) if (b.width, b.height) != (a.width, a.height) else b
+    step = step or max(2.0, max(a.width, a.height) / 32)
+    pix, rays = _valid_rays_cached(a.model, a.width, a.height, a.params, a.fov_deg, float(step))
+    mixed = torch.tensor([a.params[:4] + b.params[4:]], dtype=torch.float64)
+    moved = a.camera_model.project(rays[None], mixed)[0][0]
+    return float((moved - pix).norm(dim=0).max()) if pix.shape[1] else 0.0
+
+
+@lru_cache(maxsize=16)
+def _valid_rays_cached(model: str, width: int, height: int, params: tuple[float, ...], fov_deg: float,
+                       step: float) -> tuple[torch.Tensor, torch.Tensor]:
+    return valid_rays(get_fisheye_model(model), torch.tensor(params, dtype=torch.float64), width, height, step, fov_deg)
+
+
+def lens_mask_from_max(lit: np.ndarray | torch.Tensor, threshold: float = 8.0) -> torch.Tensor:
+    """The image circle from a per-pixel maximum brightness (H, W) in 0-255 over frames -> (H, W) bool: the largest
+    4-connected region brighter than `threshold`, eroded by 1 px (rim pixels blended with the black drop out)."""
+    import cv2
+
+    m = lit.detach().cpu().numpy() if isinstance(lit, torch.Tensor) else np.asarray(lit)
+    on = (m > threshold).astype(np.uint8)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(on, connectivity=4)
+    if n > 1:                                          # keep the largest lit region: the circle itself
+        on = (labels == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))).astype(np.uint8)
+    on = cv2.erode(on, np.ones((3, 3), np.uint8))
+    return torch.from_numpy(on > 0)
+
+
 def lens_mask_from_images(images: np.ndarray | torch.Tensor, threshold: float = 8.0) -> torch.Tensor:
     """The image circle measured from frames: (N, H, W, 3) uint8 RGB -> (H, W) bool, True where any frame is
     brighter than `threshold` (0-255) in any channel, then eroded by 1 px so rim pixels blended with the black drop out.
 
     A fisheye's black surround is fixed in the image whatever the intrinsics estimate says, so measuring it beats
     deriving it from a nominal that may be a few % off."""
-    import cv2
-
     imgs = images.detach().cpu().numpy() if isinstance(images, torch.Tensor) else np.asarray(images)
-    lit = (imgs.max(axis=(0, 3)) > threshold).astype(np.uint8)
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(lit, connectivity=4)
-    if n > 1:                                          # keep the largest lit region: the circle itself
-        lit = (labels == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))).astype(np.uint8)
-    lit = cv2.erode(lit, np.ones((3, 3), np.uint8))
-    return torch.from_numpy(lit > 0)
+    return lens_mask_from_max(imgs.max(axis=(0, 3)), threshold)
 
 
 def is_fisheye(camera_model: str) -> bool:
     return camera_model in FISHEYE_MODELS
 
 
-__all__ = ["FisheyeCamera", "get_fisheye_model", "is_fisheye", "lens_mask_from_images", "EQUIDISTANT", "YAML_KEY",
-           "DEFAULT_FOV_DEG", "DEFAULT_SHAPE"]
+__all__ = ["FisheyeCamera", "get_fisheye_model", "is_fisheye", "lens_mask_from_images", "lens_mask_from_max",
+           "camera_from_info", "shape_distance_px", "EQUIDISTANT", "YAML_KEY", "DEFAULT_FOV_DEG", "DEFAULT_SHAPE"]

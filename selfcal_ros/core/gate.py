@@ -6,6 +6,12 @@ Pure logic (no torch, no ROS) so every rule is unit-testable. A candidate is acc
 (2) plausibility: every changed parameter is within `max_deviation` of the nominal K,
 (3) stability: the last `stable_rounds` candidates agree within `stability_tol`,
 (4) an A/B test: the proposal lowers the photometric loss against the published K on held-out triplets.
+
+Fisheye cameras (FisheyeCamera: ucm / eucm / ds) add their shape parameters: observable with any rotation (like cx,
+cy: they bend image offsets about the principal point); plausible within `max_deviation` of the nominal's value
+(absolute: they are dimensionless and of order 1); and, for stability and the minimum change, measured by what they
+do to the image: the largest pixel displacement over the valid field of view, relative to fx, so that xi and alpha
+trading against each other (Double Sphere) do not count as instability. Pinhole decisions are unchanged.
 """
 from __future__ import annotations
 
@@ -44,26 +50,51 @@ class GateDecision:
     spread: float | None = None
 
 
-def observability(excitation: dict[str, float], min_deg: float, aspect_tie: bool) -> dict[str, bool]:
-    """Which of fx, fy, cx, cy the motion makes observable. excitation: {"yaw", "pitch"} in deg/frame."""
+def observability(excitation: dict[str, float], min_deg: float, aspect_tie: bool,
+                  shape: tuple[str, ...] = ()) -> dict[str, bool]:
+    """Which of fx, fy, cx, cy (and a fisheye's `shape` parameters) the motion makes observable.
+    excitation: {"yaw", "pitch"} in deg/frame."""
     yaw, pitch = abs(excitation.get("yaw", 0.0)), abs(excitation.get("pitch", 0.0))
     fx = yaw >= min_deg
     # A rotation scales image offsets about the principal point, so any rotation pins cx and cy.
     rot = math.hypot(yaw, pitch) >= min_deg
-    return {"fx": fx, "fy": pitch >= min_deg or (aspect_tie and fx), "cx": rot, "cy": rot}
+    return {"fx": fx, "fy": pitch >= min_deg or (aspect_tie and fx), "cx": rot, "cy": rot, **{n: rot for n in shape}}
 
 
-def _compose(candidate: PinholeCamera, published: PinholeCamera, take: dict[str, bool]) -> PinholeCamera:
+def names_of(cam) -> tuple[str, ...]:
+    """fx, fy, cx, cy, then a fisheye camera's shape parameters (PARAM_NAMES for a PinholeCamera)."""
+    return tuple(cam.as_dict())
+
+
+def _is_shape(name: str) -> bool:
+    return name not in PARAM_NAMES
+
+
+def _compose(candidate, published, take: dict[str, bool]):
     """Candidate values where `take` is true, published values elsewhere (both at the same image size)."""
     c, p = candidate.as_dict(), published.as_dict()
-    v = {k: (c[k] if take[k] else p[k]) for k in PARAM_NAMES}
-    return PinholeCamera(published.width, published.height, **v)
+    v = {k: (c[k] if take[k] else p[k]) for k in p}
+    if isinstance(published, PinholeCamera):
+        return PinholeCamera(published.width, published.height, **v)
+    return type(published).from_dict(published.model, published.width, published.height, v, published.fov_deg)
 
 
-def _deviation(cam: PinholeCamera, nominal: PinholeCamera, name: str) -> float:
-    """Relative deviation of one parameter from the nominal (principal point relative to the image size)."""
+def _deviation(cam, nominal, name: str) -> float:
+    """Relative deviation of one parameter from the nominal (principal point relative to the image size; a
+    fisheye's dimensionless shape parameters absolute)."""
+    if _is_shape(name):
+        return abs(cam.as_dict()[name] - nominal.as_dict()[name])
     denom = {"fx": nominal.fx, "fy": nominal.fy, "cx": nominal.width, "cy": nominal.height}[name]
     return abs(getattr(cam, name) - getattr(nominal, name)) / denom
+
+
+def _shape_px(a, b) -> float:
+    """Pixels the shape difference between fisheye cameras a and b moves the image by (0 for pinhole)."""
+    if isinstance(a, PinholeCamera):
+        return 0.0
+    from selfcal_ros.core.fisheye_camera import shape_distance_px   # torch: only for fisheye cameras
+
+    return shape_distance_px(a, b)
 
 
 def _squash(x: float, half: float) -> float:
@@ -84,10 +115,15 @@ class ConfidenceGate:
         self.history.clear()
 
     def _spread(self, names: list[str]) -> float:
-        """Largest (max - min) / mean fx over the history for the given parameters."""
+        """Largest (max - min) / mean fx over the history for the given parameters; shape parameters together as
+        the largest pixel displacement between two candidates' shapes / mean fx."""
         fx = sum(c.fx for c in self.history) / len(self.history)
-        return max((max(getattr(c, n) for c in self.history) - min(getattr(c, n) for c in self.history)) / fx
-                   for n in names)
+        spread = max((max(getattr(c, n) for c in self.history) - min(getattr(c, n) for c in self.history)) / fx
+                     for n in names if not _is_shape(n)) if any(not _is_shape(n) for n in names) else 0.0
+        if any(_is_shape(n) for n in names):
+            h = list(self.history)
+            spread = max([spread] + [_shape_px(a, b) / fx for i, a in enumerate(h) for b in h[i + 1:]])
+        return spread
 
     def decide(self, candidate: PinholeCamera, published: PinholeCamera, excitation: dict[str, float],
                loss_fn: Callable[[PinholeCamera], float]) -> GateDecision:
@@ -103,7 +139,7 @@ class ConfidenceGate:
         while len(self.history) > cfg.stable_rounds:
             self.history.popleft()
 
-        obs = observability(excitation, cfg.min_excitation_deg, cfg.aspect_tie)
+        obs = observability(excitation, cfg.min_excitation_deg, cfg.aspect_tie, names_of(published)[len(PARAM_NAMES):])
         proposal = _compose(candidate, published, obs)
         rot = math.hypot(excitation.get("yaw", 0.0), excitation.get("pitch", 0.0))
         exc_conf = _squash(rot, cfg.min_excitation_deg)
@@ -112,15 +148,19 @@ class ConfidenceGate:
             return GateDecision(False, reason, float(min(max(conf, 0.0), 1.0)), published, proposal, obs, **kw)
 
         excitation_text = (f"yaw {excitation.get('yaw', 0.0):.2f}, pitch {excitation.get('pitch', 0.0):.2f} deg/frame")
-        names = [n for n in PARAM_NAMES if obs[n]]
+        all_names = names_of(published)
+        names = [n for n in all_names if obs[n]]
         if not names:
             return hold(f"hold: not observable ({excitation_text} < {cfg.min_excitation_deg:g}); "
-                        "fx, fy, cx, cy keep the published values", 0.0)
-        kept = [n for n in PARAM_NAMES if not obs[n]]
+                        f"{', '.join(all_names)} keep the published values", 0.0)
+        kept = [n for n in all_names if not obs[n]]
         kept_text = f"; {', '.join(kept)} not observable, kept" if kept else ""
 
         for n in names:
             dev = _deviation(proposal, self.nominal, n)
+            if dev > cfg.max_deviation and _is_shape(n):
+                return hold(f"hold: implausible {n} = {proposal.as_dict()[n]:.4f}, {dev:.3f} off nominal "
+                            f"{self.nominal.as_dict()[n]:.4f} (max {cfg.max_deviation:g})", 0.0)
             if dev > cfg.max_deviation:
                 return hold(f"hold: implausible {n} = {getattr(proposal, n):.1f}, {100 * dev:.0f} % off nominal "
                             f"{getattr(self.nominal, n):.1f} (max {100 * cfg.max_deviation:.0f} %)", 0.0)
@@ -134,9 +174,14 @@ class ConfidenceGate:
             return hold(f"hold: unstable, spread {100 * spread:.2f} % over {cfg.stable_rounds} rounds "
                         f"> {100 * cfg.stability_tol:.2f} %", math.sqrt(stab_conf * exc_conf) * 0.5, spread=spread)
 
-        change = max(abs(getattr(proposal, n) - getattr(published, n)) for n in names) / published.fx
-        changed = tuple(n for n in names if abs(getattr(proposal, n) - getattr(published, n)) / published.fx
-                        >= cfg.min_change)
+        moved = {n: abs(getattr(proposal, n) - getattr(published, n)) / published.fx for n in names
+                 if not _is_shape(n)}
+        shape = [n for n in names if _is_shape(n)]
+        if shape:                  # the shape parameters together, by the pixels they move
+            px = _shape_px(published, proposal) / published.fx
+            moved.update({n: px for n in shape if proposal.as_dict()[n] != published.as_dict()[n]})
+        change = max(moved.values(), default=0.0)
+        changed = tuple(n for n in names if moved.get(n, 0.0) >= cfg.min_change)
         if change < cfg.min_change:
             return hold(f"hold: candidate within {100 * change:.3f} % of the published K (min change "
                         f"{100 * cfg.min_change:.2f} %)", math.sqrt(stab_conf * exc_conf), spread=spread)

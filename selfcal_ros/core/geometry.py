@@ -133,7 +133,8 @@ def pose_from_axisangle_translation(aa: torch.Tensor, t: torch.Tensor, invert: b
 def sample(src: torch.Tensor, pix: torch.Tensor, padding_mode: str = "border") -> torch.Tensor:
     """Bilinearly sample src (B, C, H, W) at pix (B, 2, H*W) in pixel coordinates -> (B, C, H, W)."""
     _, _, h, w = src.shape
-    grid = pixels_to_grid(pix, h, w).to(src.dtype)
+    # A non-finite coordinate (NaN depth or pose) crashes grid_sample's backward: send it outside the image.
+    grid = torch.nan_to_num(pixels_to_grid(pix, h, w).to(src.dtype), nan=-2.0, posinf=-2.0, neginf=-2.0)
     return F.grid_sample(src, grid, mode="bilinear", padding_mode=padding_mode, align_corners=False)
 
 
@@ -153,7 +154,7 @@ def warp(src: torch.Tensor, depth_tgt: torch.Tensor, T_src_tgt: torch.Tensor, K:
     z = p[:, 2:3]
     pix = p[:, :2] / z.clamp(min=1e-3)
     u, v = pix[:, 0:1], pix[:, 1:2]
-    valid = (z > 1e-3) & (u >= -0.5) & (u <= w - 0.5) & (v >= -0.5) & (v <= h - 0.5)
+    valid = (z > 1e-3) & (u >= -0.5) & (u <= w - 0.5) & (v >= -0.5) & (v <= h - 0.5)  # False for NaN too
     return sample(src, pix, padding_mode), valid.reshape(b, 1, h, w)
 
 

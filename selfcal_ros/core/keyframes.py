@@ -16,6 +16,25 @@ _MIN_TRACKS = 12
 _MIN_MEAN_ABS_DIFF = 1.5  # grey levels; fallback motion threshold
 
 
+MIN_CONTRAST = 2.0          # grey-level std below which a frame is blank (black, white, lens cap)
+MAX_CLIPPED = 0.9           # fraction of pixels at 0 or 255 above which a frame is over/under-exposed
+
+
+def frame_problem(image: np.ndarray) -> str | None:
+    """Why an (H, W, 3) uint8 RGB frame carries no usable texture (None when it does).
+
+    Why: the keyframe selector's fallback counts a black frame as big motion, and a triplet around it would
+    fine-tune K on a pose net's guess over an empty image. Checked on a 1/8 subsample: ~0.1 ms at 1242x375."""
+    g = image[::8, ::8].mean(axis=2)
+    std = float(g.std())
+    if std < MIN_CONTRAST:
+        return f"blank frame (mean grey {g.mean():.0f}, contrast {std:.1f} < {MIN_CONTRAST:g})"
+    clipped = float(np.mean((g <= 2) | (g >= 253)))
+    if clipped > MAX_CLIPPED:
+        return f"over/under-exposed frame ({100 * clipped:.0f} % of pixels clipped)"
+    return None
+
+
 def image_motion(prev_grey: np.ndarray, grey: np.ndarray) -> float:
     """Median sparse optical-flow magnitude (px) from prev_grey to grey, both (h, w) uint8.
 
@@ -136,6 +155,11 @@ class TripletBuffer:
         while len(self.triplets) > self.capacity:
             self.triplets.popleft()
         return t
+
+    def discard(self, drop: list[Triplet]) -> None:
+        """Remove these triplets (e.g. ones whose depth came out non-finite)."""
+        ids = {id(t) for t in drop}
+        self.triplets = deque(t for t in self.triplets if id(t) not in ids)
 
     def train(self) -> list[Triplet]:
         return [t for t in self.triplets if not t.held_out]

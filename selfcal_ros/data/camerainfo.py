@@ -21,16 +21,26 @@ def make_K(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
+PRINCIPAL_POINT_SHARE = 0.2  # principal point error as a share of the focal error (see perturb_K)
+
+
 def perturb_K(K: np.ndarray, error: float, seed: int) -> np.ndarray:
-    """K with each of fx, fy, cx, cy off by `error` (relative to its own value) in a seeded random direction."""
+    """A wrong nominal K: focal length off by `error` (fx and fy together), principal point off by
+    PRINCIPAL_POINT_SHARE * `error` of its own value (each axis its own seeded direction).
+
+    Why this shape: a wrong focal length (datasheet value, focus or heat drift) scales fx and fy alike and keeps
+    the pixel aspect, which is what the calibrator's default aspect tie assumes; a principal point taken as the
+    image centre or from an old calibration is typically off by 1-3 % of the image size, not by the focal error
+    (15 % -> fx, fy 15 %, cx, cy 3 %: 9.4 px and 2.7 px on the 640x192 synthetic camera)."""
     if error < 0 or not np.isfinite(error):
         raise ValueError(f"nominal error must be a finite fraction >= 0, got {error}")
     if error == 0:
         return np.array(K, np.float64)
     signs = np.where(np.random.default_rng([int(seed), 0x5E1F]).uniform(size=4) < 0.5, -1.0, 1.0)
     out = np.array(K, np.float64)
-    for s, (r, c) in zip(signs, ((0, 0), (1, 1), (0, 2), (1, 2))):
-        out[r, c] *= 1.0 + s * error
+    for s, share, (r, c) in zip((signs[0], signs[0], signs[2], signs[3]), (1.0, 1.0) + (PRINCIPAL_POINT_SHARE,) * 2,
+                                ((0, 0), (1, 1), (0, 2), (1, 2))):
+        out[r, c] *= 1.0 + s * share * error
     return out
 
 

@@ -60,6 +60,10 @@ class TripletDataset(Dataset):
         cams = [c.camera.scaled(self.width, self.height) for c in self.clips if c.camera is not None]
         if not cams:
             return None
+        if not isinstance(cams[0], PinholeCamera):     # a fisheye (FisheyeCamera): every native parameter
+            first = cams[0]
+            med = {k: float(np.median([c.as_dict()[k] for c in cams])) for k in first.as_dict()}
+            return type(first).from_dict(first.model, self.width, self.height, med, first.fov_deg)
         med = {k: float(np.median([getattr(c, k) for c in cams])) for k in ("fx", "fy", "cx", "cy")}
         return PinholeCamera(self.width, self.height, **med)
 

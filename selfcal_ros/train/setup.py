@@ -49,7 +49,8 @@ def build_clips(args: argparse.Namespace, width: int, height: int) -> list:
     if args.data == "synthetic":
         motions = [m.strip() for m in args.motions.split(",") if m.strip()]
         return synthetic_clips(motions, parse_int_list(args.seeds), args.frames, width, height,
-                               nominal_error=args.nominal_error, pitch_roll=args.pitch_roll)
+                               nominal_error=args.nominal_error, pitch_roll=args.pitch_roll,
+                               camera_model=getattr(args, "camera_model", None) or "pinhole")
     if args.data == "kitti":
         from selfcal_ros.train.kitti_source import kitti_clips
 

@@ -26,8 +26,11 @@ def parse_int_list(text: str) -> list[int]:
 
 
 def synthetic_clips(motions: Iterable[str], seeds: Iterable[int], frames: int, width: int, height: int,
-                    nominal_error: float = 0.0, pitch_roll: float = 0.3) -> list[Clip]:
-    """One generated sequence per (motion, seed), rendered straight at (width, height) with exact depth."""
+                    nominal_error: float = 0.0, pitch_roll: float = 0.3, camera_model: str = "pinhole") -> list[Clip]:
+    """One generated sequence per (motion, seed), rendered straight at (width, height) with exact depth.
+
+    camera_model ucm | eucm | ds renders a fisheye (core/fisheye.py): its clips carry FisheyeCamera nominal and
+    truth, and the depth is the range along the ray."""
     from selfcal_ros.data.synthetic import generate
 
     clips: list[Clip] = []
@@ -35,12 +38,14 @@ def synthetic_clips(motions: Iterable[str], seeds: Iterable[int], frames: int, w
         for seed in seeds:
             try:
                 seq = generate(motion=motion, frames=frames, seed=seed, width=width, height=height,
-                               pitch_roll=pitch_roll, nominal_error=nominal_error)
+                               pitch_roll=pitch_roll, nominal_error=nominal_error, camera_model=camera_model)
             except ValueError as e:
                 raise UserError(f"synthetic data: {e}") from None
+            fisheye = camera_model != "pinhole"
             clips.append(ArrayClip(name=f"synthetic-{motion}-{seed}",
-                                   camera=PinholeCamera.from_K(seq.K_nominal, width, height),
-                                   truth=PinholeCamera.from_K(seq.K, width, height),
+                                   camera=seq.camera_nominal if fisheye else PinholeCamera.from_K(seq.K_nominal, width,
+                                                                                                  height),
+                                   truth=seq.camera if fisheye else PinholeCamera.from_K(seq.K, width, height),
                                    centers=all_centers(len(seq.images)), native_size=(width, height),
                                    images=seq.images, depths=seq.depth, poses=seq.poses))
     return clips

@@ -1,0 +1,51 @@
+"""Geometric initial pose of a frame pair: sparse optical flow + PnP against the frozen depth.
+
+Why: the photometric loss is only locally convex in the pose; started from a poor pose-net guess, the
+per-triplet pose refinement settles where translation absorbs the rotation error (measured on synthetic turns with
+the bundled model: loss 3x higher than from the true pose, K biased by 10-25 %). Tracked corners back-projected
+with the frozen depth and the current K give a RANSAC PnP pose whose rotation is right to the K error, and the
+depth net's own scale comes with it, which the joint K + pose refinement then only has to polish.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+MIN_POINTS = 12
+
+
+def track(grey_a: np.ndarray, grey_b: np.ndarray, max_points: int = 400) -> tuple[np.ndarray, np.ndarray]:
+    """Corners of a tracked into b with a forward-backward check -> (N, 2) in a, (N, 2) in b, float32 pixels."""
+    pts = cv2.goodFeaturesToTrack(grey_a, max_points, 0.01, 4, blockSize=5)
+    if pts is None or len(pts) < MIN_POINTS:
+        return np.empty((0, 2), np.float32), np.empty((0, 2), np.float32)
+    lk = dict(winSize=(15, 15), maxLevel=3, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
+    fwd, ok1, _ = cv2.calcOpticalFlowPyrLK(grey_a, grey_b, pts, None, **lk)
+    back, ok2, _ = cv2.calcOpticalFlowPyrLK(grey_b, grey_a, fwd, None, **lk)
+    good = (ok1[:, 0] == 1) & (ok2[:, 0] == 1) & (np.linalg.norm((back - pts)[:, 0], axis=1) < 0.5)
+    return pts[good, 0], fwd[good, 0]
+
+
+def pnp_pose(grey_tgt: np.ndarray, grey_src: np.ndarray, depth_tgt: np.ndarray,
+             K: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """T_src_tgt as (rotation vector (3,), translation (3,)) in the depth's units, or None when too few inliers.
+
+    grey_* (h, w) uint8, depth_tgt (h, w) z-depth of the target, K (3, 3) at that size."""
+    p_tgt, p_src = track(grey_tgt, grey_src)
+    if len(p_tgt) < MIN_POINTS:
+        return None
+    h, w = depth_tgt.shape
+    ui = np.clip(np.round(p_tgt[:, 0]).astype(int), 0, w - 1)
+    vi = np.clip(np.round(p_tgt[:, 1]).astype(int), 0, h - 1)
+    z = depth_tgt[vi, ui].astype(np.float64)
+    keep = np.isfinite(z) & (z > 0)
+    if keep.sum() < MIN_POINTS:
+        return None
+    rays = np.linalg.solve(K, np.stack([p_tgt[keep, 0], p_tgt[keep, 1], np.ones(int(keep.sum()))]).astype(np.float64))
+    X = (rays * z[keep]).T
+    ok, rvec, tvec, inliers = cv2.solvePnPRansac(X, p_src[keep].astype(np.float64), K.astype(np.float64), None,
+                                                 iterationsCount=100, reprojectionError=1.0, confidence=0.99,
+                                                 flags=cv2.SOLVEPNP_ITERATIVE)
+    if not ok or inliers is None or len(inliers) < MIN_POINTS:
+        return None
+    return rvec[:, 0], tvec[:, 0]

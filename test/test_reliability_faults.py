@@ -1,0 +1,308 @@
+"""Reliability, fault rows (RELIABILITY.md): an exception in the worker or ingest thread, a diverging estimate,
+SIGKILL / SIGTERM in the middle of a save, and a restart after each.
+
+The thread-fault test runs the node in-process with its executor spinning (so the watchdog timer is real); the
+kill-during-save test kills writer processes hundreds of times; the live test does worker faults, SIGKILL and
+SIGTERM against a real node process."""
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+from conftest import BIN, REPO, wait_for  # noqa: E402
+from ros_helper import image_msg, in_process_node, info_msg  # noqa: E402
+from test_node_services import HELPER, tiny_model  # noqa: E402,F401  (fixture)
+from test_reliability_input import frames, ros_ctx  # noqa: E402,F401  (fixtures)
+
+from selfcal_ros.core.camera import PinholeCamera  # noqa: E402
+
+W, H = 320, 96
+SAVED = PinholeCamera(W, H, 185.5, 184.0, 158.0, 47.0)
+NOMINAL = (W, H, 190.0, 188.0, 160.0, 48.0)
+TINY = {"device": "cpu", "net_width": 64, "net_height": 64}
+
+
+@pytest.fixture
+def spinning(ros_ctx):  # noqa: F811
+    """Spin nodes added to the returned executor on a background thread (timers and the watchdog run)."""
+    from rclpy.executors import SingleThreadedExecutor
+
+    ex = SingleThreadedExecutor(context=ros_ctx)
+    t = threading.Thread(target=ex.spin, daemon=True)
+    yield ex, t
+    ex.shutdown(timeout_sec=5)
+
+
+def test_thread_faults_are_error_then_restarted_and_k_kept(ros_ctx, spinning, tiny_model,  # noqa: F811
+                                                          frames, tmp_path, monkeypatch):  # noqa: F811
+    from selfcal_ros.core.calibrator import OnlineCalibrator
+
+    calls = {"n": 0}
+    run_round = OnlineCalibrator.run_round
+
+    def flaky(self):
+        calls["n"] += 1
+        if calls["n"] <= 2:
+            raise RuntimeError("injected fault in round")
+        return run_round(self)
+
+    monkeypatch.setattr(OnlineCalibrator, "run_round", flaky)
+    monkeypatch.setenv("SELFCAL_FAILPOINTS", "ingest:1")          # the first frame also kills the ingest thread
+    calib = tmp_path / "cal.yaml"
+    SAVED.save_yaml(calib)
+    # min_loss_gain 1: the gate never accepts, so the published K must stay the saved one throughout
+    node = in_process_node(ros_ctx, {**TINY, "model_path": str(tiny_model), "calibration_file": str(calib),
+                                     "min_loss_gain": 1.0, "queue_size": 100}, start=False)
+    node.start(threads=True)
+    ex, t = spinning
+    ex.add_node(node)
+    t.start()
+    try:
+        node._on_info(info_msg(*NOMINAL))
+        for i, f in enumerate(frames):
+            node._on_image(image_msg(f, 1.0 + 0.1 * i))
+            if i == 0:
+                wait_for(lambda: node.restarts["ingest"] == 1, 10, what="ingest thread restart")
+
+        def errored():
+            d = node.diagnostics_values()
+            return d if d[0] == b"\x02" and "worker thread failed" in d[1] else None
+        level, message, values = wait_for(errored, 30, what="ERROR on /diagnostics from the worker fault")
+        assert "RuntimeError: injected fault in round" in message and values["fx"] == f"{SAVED.fx:.3f}"
+        wait_for(lambda: node.calibrator is not None and node.calibrator.rounds >= 1 and not node.faults, 60,
+                 what="recovery")
+        level, message, values = node.diagnostics_values()
+        assert level == b"\x00" and values["worker_restarts"] == "2" and values["ingest_restarts"] == "1"
+        assert {round(m.k[0], 6) for m in node.sent} == {SAVED.fx}          # only ever the last good K
+        assert PinholeCamera.load_yaml(calib) == SAVED
+        assert len([x for _, x in node.recent_log if "worker thread failed" in x]) == 2
+    finally:
+        node.stop()
+        ex.remove_node(node)
+        node.destroy_node()
+    assert not any(th.is_alive() for th in node._threads.values())
+
+
+def test_an_exception_in_an_executor_callback_does_not_stop_the_node(ros_ctx, spinning, tiny_model,  # noqa: F811
+                                                                     tmp_path):
+    node = in_process_node(ros_ctx, {**TINY, "model_path": str(tiny_model),
+                                     "calibration_file": str(tmp_path / "c.yaml"), "diagnostics_period_s": 0.05},
+                           start=False)
+    node.start(threads=True)
+
+    def broken():
+        raise KeyError("bug in diagnostics")
+
+    node.diagnostics_values = broken
+    ex, t = spinning
+    ex.add_node(node)
+    t.start()
+    try:
+        wait_for(lambda: node.callback_errors >= 3, 30, what="guarded callback errors")
+        lags = len(node.lags)
+        wait_for(lambda: len(node.lags) > lags + 2, 30, what="the executor still running timers")
+        node._on_info(info_msg(*NOMINAL))
+        assert node.sent[-1].k[0] == NOMINAL[2] and t.is_alive()
+        assert len([x for _, x in node.recent_log if "_publish_diagnostics failed: KeyError" in x]) == 1  # throttled
+        res = node._guard(lambda req, resp: 1 / 0)(None, "response")  # a service answers with its response
+        assert res == "response"
+    finally:
+        node.stop()
+        ex.remove_node(node)
+        node.destroy_node()
+
+
+DIVERGE = r"""
+import json, sys
+import torch
+import selfcal_ros.core.calibrator as C
+from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.model import ModelConfig, SelfCalModel
+from selfcal_ros.data.synthetic import generate
+
+mode = sys.argv[1]
+torch.manual_seed(0)
+seq = generate("turns", frames=12, seed=0, width=320, height=96)
+nominal = PinholeCamera(320, 96, 190.0, 188.0, 160.0, 48.0)
+depth_fn = (lambda x: torch.full_like(x[:, :1], float("nan"))) if mode == "nan_depth" else None
+calls = {"n": 0}
+loss_fn = C.photometric_loss
+def nan_on_third_step(*a, **k):                     # steps 1, 2 learn; step 3 diverges (first round only)
+    calls["n"] += 1
+    loss = loss_fn(*a, **k)
+    return loss * float("nan") if calls["n"] == 3 else loss
+if mode == "nan_loss":
+    C.photometric_loss = nan_on_third_step
+cal = C.OnlineCalibrator(SelfCalModel(ModelConfig(width=64, height=32)), nominal,
+                         C.CalibratorConfig(net_width=64, net_height=64), depth_fn=depth_fn)
+for i, im in enumerate(seq.images):
+    cal.add_frame(0.1 * i, im)
+out = []
+for _ in range(2):
+    before = cal.intrinsics.values().detach().clone()
+    est = cal.run_round()
+    after = cal.intrinsics.values().detach()
+    out.append({"accepted": est.accepted, "reason": est.reason, "published": cal.published.as_dict(),
+                "restored": bool(torch.equal(after, before)), "finite": bool(torch.isfinite(after).all())})
+print(json.dumps(out))
+"""
+
+
+def _diverge(mode: str) -> list[dict]:
+    """Run DIVERGE in a child process: a crash there (torch's grid_sample backward segfaults on a NaN sampling
+    grid) is one failed test, not the end of the test session."""
+    out = subprocess.run([sys.executable, "-c", DIVERGE, mode], capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert out.returncode == 0, f"calibrator process died (rc {out.returncode}): {out.stderr[-1500:]}"
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+NOMINAL_K = {"fx": 190.0, "fy": 188.0, "cx": 160.0, "cy": 48.0}
+
+
+def test_diverging_round_rolls_back_and_keeps_k():
+    """A non-finite loss in the middle of a round: the round is held as 'hold: diverged', the learning state is
+    what it was before the round (core: OnlineCalibrator.run_round), K unchanged; the next round learns again."""
+    first, second = _diverge("nan_loss")
+    assert not first["accepted"] and first["reason"].startswith("hold: diverged"), first
+    assert first["restored"] and first["finite"] and first["published"] == NOMINAL_K
+    assert not second["reason"].startswith("hold: diverged") and not second["restored"] and second["finite"]
+
+
+def test_nan_depth_does_not_crash_and_keeps_k():
+    """A depth backend that returns NaN (a broken ONNX export, fp16 overflow): no crash, nothing accepted, K and
+    the learning state stay finite."""
+    for r in _diverge("nan_depth"):
+        assert not r["accepted"] and r["finite"] and r["published"] == NOMINAL_K, r
+
+
+def test_node_reports_a_diverged_round_and_publishes_nothing(ros_ctx, tiny_model, tmp_path):  # noqa: F811
+    """The node side of the row above: a held 'diverged' estimate is WARN on /diagnostics, counted, not published."""
+    from types import SimpleNamespace
+
+    node = in_process_node(ros_ctx, {**TINY, "model_path": str(tiny_model),
+                                     "calibration_file": str(tmp_path / "c.yaml")})
+    try:
+        node._on_info(info_msg(*NOMINAL))
+        sent = len(node.sent)
+        est = SimpleNamespace(accepted=False, reason="hold: diverged (loss nan), rolled back", confidence=0.0,
+                              loss=float("nan"), round=1, published=node.published, stamp=1.0)
+        node._on_estimate(est)
+        level, message, values = node.diagnostics_values()
+        assert level == b"\x01" and message.startswith("hold: diverged") and values["diverged"] == "1"
+        assert len(node.sent) == sent and not (tmp_path / "c.yaml").exists() and not node.faults
+        assert [x for _, x in node.recent_log if "diverged" in x] == ["round 1: hold: diverged (loss nan), rolled back"]
+    finally:
+        node.destroy_node()
+
+
+WRITER = r"""
+import json, os, random, signal, sys, time
+from pathlib import Path
+from selfcal_ros.core.camera import PinholeCamera
+
+path, rounds = Path(sys.argv[1]), int(sys.argv[2])
+random.seed(0)
+expected = None                       # fx of the file on disk before this round
+for r in range(rounds):
+    base = 1000.0 * (r + 1)
+    rd, wr = os.pipe()
+    pid = os.fork()
+    if pid == 0:                      # child: write calibrations as fast as it can, report each completed one
+        os.close(rd)
+        i = 0
+        while True:
+            PinholeCamera(640, 192, base + i, base + i, 320.0, 96.0).save_yaml(path)
+            os.write(wr, f"{i}\n".encode())
+            i += 1
+    os.close(wr)
+    time.sleep(random.uniform(0.005, 0.05))
+    sig = signal.SIGKILL if r % 2 == 0 else signal.SIGTERM
+    os.kill(pid, sig)
+    os.waitpid(pid, 0)
+    done = [int(x) for x in os.read(rd, 1 << 20).split()]
+    os.close(rd)
+    last = done[-1] if done else -1
+    try:
+        fx = PinholeCamera.load_yaml(path).fx
+    except Exception as e:
+        fx = repr(e)
+    ok_values = {base + last, base + last + 1} | ({expected} if last < 0 else set())
+    print(json.dumps({"round": r, "signal": int(sig), "completed": last + 1, "fx": fx, "ok": fx in ok_values,
+                      "tmp_left": len(list(path.parent.glob(f".{path.name}.*.tmp")))}), flush=True)
+    expected = fx
+"""
+
+
+def test_sigkill_or_sigterm_during_saves_leaves_old_or_new_file(tmp_path):
+    path = tmp_path / "cal.yaml"
+    PinholeCamera(640, 192, 500.0, 500.0, 320.0, 96.0).save_yaml(path)
+    out = subprocess.run([sys.executable, "-c", WRITER, str(path), "60"], capture_output=True, text=True,
+                         timeout=120, cwd=REPO)
+    assert out.returncode == 0, out.stderr[-2000:]
+    rounds = [json.loads(x) for x in out.stdout.splitlines()]
+    assert len(rounds) == 60
+    bad = [r for r in rounds if not r["ok"]]
+    assert not bad, bad[:5]                                   # always the old or the new calibration
+    assert sum(r["completed"] > 0 for r in rounds) > 30       # the kills landed in a stream of saves ...
+    assert rounds[-1]["tmp_left"] >= 5                        # ... many inside one (its temp file left behind)
+    assert {r["signal"] for r in rounds} == {int(signal.SIGKILL), int(signal.SIGTERM)}
+
+
+def _record(out: Path) -> dict:
+    try:
+        return json.loads(out.read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def test_live_worker_faults_then_sigkill_then_sigterm(ros_env, tmp_path, tiny_model):  # noqa: F811
+    calib = tmp_path / "cal.yaml"
+    SAVED.save_yaml(calib)
+    out = tmp_path / "w.json"
+    watcher = subprocess.Popen([sys.executable, HELPER, "watch", str(out), "180"], env=ros_env)
+
+    def start(**env) -> subprocess.Popen:
+        return subprocess.Popen([str(BIN / "recalibrator"), "--ros-args", "-p", "device:=cpu",
+                                 "-p", f"model_path:={tiny_model}", "-p", f"calibration_file:={calib}",
+                                 "-p", "net_width:=64", "-p", "net_height:=64", "-p", "min_loss_gain:=1.0",
+                                 "-p", "diagnostics_period_s:=0.1"], env={**ros_env, **env},
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+    node = start(SELFCAL_FAILPOINTS="worker_round:2")
+    try:
+        wait_for(lambda: any(i["k"][0] == SAVED.fx for i in _record(out).get("infos", [])), 60, what="resumed K")
+        feeder = subprocess.Popen([sys.executable, HELPER, "stream", "60", "10", str(W), str(H)], env=ros_env,
+                                  stdout=subprocess.DEVNULL)
+        diags = lambda: _record(out).get("diagnostics", [])  # noqa: E731
+        err = wait_for(lambda: next((d for d in diags() if d["level"] == 2), None), 60, what="ERROR diagnostics")
+        assert "worker thread failed: RuntimeError: failpoint worker_round" in err["message"]
+        assert err["fx"] == f"{SAVED.fx:.3f}"                          # the last good K, while faulted
+        ok = wait_for(lambda: next((d for d in diags() if d["worker_restarts"] == "2" and d["level"] == 0
+                                    and int(d["rounds"]) >= 1), None), 60, what="recovered worker")
+        assert ok["fault"] == ""
+        feeder.wait(timeout=60)
+        node.send_signal(signal.SIGKILL)                               # power cut / OOM kill
+        node.wait(timeout=30)
+        assert PinholeCamera.load_yaml(calib) == SAVED
+        seen = len(_record(out)["infos"])
+        node = start()
+        wait_for(lambda: any(i["k"][0] == SAVED.fx for i in _record(out)["infos"][seen:]), 60,
+                 what="K resumed after SIGKILL")
+        node.send_signal(signal.SIGTERM)                               # systemd / launch stop
+        log, _ = node.communicate(timeout=60)
+        assert node.returncode == 0 and "Traceback" not in log, log[-2000:]
+        assert PinholeCamera.load_yaml(calib) == SAVED
+        assert {round(i["k"][0], 6) for i in _record(out)["infos"]} == {SAVED.fx}
+    finally:
+        if node.poll() is None:
+            node.kill()
+            node.wait()
+        watcher.terminate()
+        watcher.wait(timeout=30)
