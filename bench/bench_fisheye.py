@@ -134,6 +134,34 @@ def drive(params: dict, seq, gt_depth: bool, gt_pose: bool, pnp: bool = True, lo
     return res
 
 
+def depth_quality(loaded, W: int, H: int, NW: int, NH: int, frames: int = 6) -> dict:
+    """Why the bundled model fails on a fisheye: AbsRel of its median-scaled depth against the truth (range for
+    ds, inside the image circle; z-depth for pinhole at the size it was trained at), sky excluded."""
+    import cv2
+
+    from selfcal_ros.core.calibrator import to_net_tensor
+    from selfcal_ros.data.scene import SKY_RANGE_M
+    from selfcal_ros.data.synthetic import generate
+
+    mc = loaded.model.config
+    res = {}
+    for m, (w, h, nw, nh) in (("pinhole", (640, 192, mc.width, mc.height)), ("ds", (W, H, NW, NH))):
+        seq = generate("turns", frames=frames, seed=0, width=w, height=h, camera_model=m)
+        rel = []
+        for i in range(frames):
+            x, _ = to_net_tensor(seq.images[i], nw, nh)
+            with torch.no_grad():
+                pred = loaded.model.predict_depth(x[None])[0, 0].numpy()
+            gt = cv2.resize(seq.depth[i], (nw, nh), interpolation=cv2.INTER_NEAREST)
+            ok = (gt > 0) & (gt < 0.5 * SKY_RANGE_M) & np.isfinite(pred)
+            if m != "pinhole":   # two pixels inside the circle: no rim
+                ok &= cv2.erode((gt > 0).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+            s = np.median(gt[ok]) / np.median(pred[ok])
+            rel.append(float(np.mean(np.abs(pred[ok] * s - gt[ok]) / gt[ok])))
+        res[m] = {"absrel": round(float(np.mean(rel)), 3), "image": f"{w}x{h}", "net": f"{nw}x{nh}"}
+    return res
+
+
 def online(args, out: dict) -> None:
     """The `online` section: ablation of the fisheye replay path, and the round time fisheye vs pinhole."""
     from selfcal_ros.core.calibrator import CalibratorConfig, OnlineCalibrator, load_model
@@ -159,6 +187,8 @@ def online(args, out: dict) -> None:
     n0 = abs(seq.camera_nominal.fx / seq.camera.fx - 1) * 100
     out["online"] = {"size": args.online_size, "net": args.online_net, "frames": args.online_frames,
                      "camera_model": "ds", "nominal_fx_error_pct": round(n0, 2), "model": loaded.path, "runs": res}
+
+    out["online"]["depth_absrel"] = depth_quality(loaded, W, H, NW, NH)
 
     # One round's time, fisheye (ds) against pinhole, same net size, same frames (true depth and pose: the
     # round itself, not the depth net), steps_per_round from the defaults.

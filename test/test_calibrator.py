@@ -25,6 +25,8 @@ def seq():
 def make(seq, **kw) -> OnlineCalibrator:
     torch.manual_seed(0)
     model = SelfCalModel(ModelConfig(width=160, height=64))   # random nets: depth and pose come from the oracle
+    # Known poses pin cy, so the narrow-field-of-view hold (for free poses) is off here unless a test sets it.
+    kw.setdefault("min_principal_point_fov_deg", 0.0)
     cfg = CalibratorConfig(net_width=0, net_height=0, steps_per_round=12, triplets_per_step=4,
                            aspect_tie=False, gate=GateConfig(aspect_tie=False), **kw)
     return OnlineCalibrator(model, PinholeCamera.from_K(seq.K_nominal, W, H), cfg)
@@ -97,3 +99,29 @@ def test_bad_input_is_reported_and_survived(seq):
     assert not cal.add_frame(100.1, small)
     with pytest.raises(Exception, match="uint8 RGB"):
         cal.add_frame(101.0, small[..., 0])
+
+
+def test_camera_bump_reconverges():
+    """The camera is knocked mid-run (its focal length truly changes by -8 %): the estimate follows the new K
+    within a bounded number of keyframes, because the FIFO buffer only holds `buffer_size` triplets."""
+    from selfcal_ros.data.synthetic import default_K, generate
+
+    K1 = default_K(W, H)
+    before = generate("turns", frames=16, seed=0, width=W, height=H)
+    after = generate("turns", frames=34, seed=1, width=W, height=H, fx=K1[0, 0] * 0.92, fy=K1[1, 1] * 0.92)
+    cal = make(before, buffer_size=10)
+    assert cal.published == PinholeCamera.from_K(K1, W, H)      # the nominal is right until the bump
+    t0 = float(before.stamps[-1]) + 0.1
+    kf_after, first_close = 0, None
+    for part, offset in ((before, 0.0), (after, t0)):
+        for i in range(len(part.images)):
+            kept = cal.add_frame(offset + float(part.stamps[i]), part.images[i], depth=part.depth[i],
+                                 T_world_cam=part.poses[i])
+            kf_after += int(kept and part is after)
+            if kept and cal.ready():
+                cal.run_round()
+                if part is after and first_close is None and abs(cal.published.fx / (K1[0, 0] * 0.92) - 1) < 0.02:
+                    first_close = kf_after
+    assert first_close is not None, f"never re-converged: published fx {cal.published.fx:.2f}, new {K1[0, 0] * 0.92:.2f}"
+    assert first_close <= 30                                    # bounded: the buffer (10) plus the gate's rounds
+    assert abs(cal.published.fx / (K1[0, 0] * 0.92) - 1) < 0.02

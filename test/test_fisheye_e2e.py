@@ -94,7 +94,7 @@ def random_nets():
 def test_fisheye_calibrator_with_true_depth_and_pose_recovers_fx_from_a_10_percent_wrong_nominal(random_nets):
     from selfcal_ros.params import defaults
 
-    seq = generate("turns", frames=18, seed=0, width=256, height=192, camera_model="ds", nominal_error=0.10)
+    seq = generate("turns", frames=14, seed=0, width=256, height=192, camera_model="ds", nominal_error=0.10)
     nominal = camera_from_info(seq.camera_info(nominal=True), "ds")     # the bag's equidistant info, converted
     assert abs(nominal.fx / seq.camera.fx - 1) == pytest.approx(0.10, abs=1e-3)
     params = {**defaults(), "camera_model": "ds", "net_width": 256, "net_height": 192, "device": "cpu",
@@ -139,7 +139,8 @@ def fisheye_replay(tmp_path_factory) -> dict:
                   "--nominal-error", "0.1")
     assert out.returncode == 0, out.stderr
     params = tmp / "params.yaml"
-    params.write_text("recalibrator:\n  ros__parameters:\n    net_width: 256\n    net_height: 192\n")
+    # 128x96: the 4:3 net size that keeps this test ~30 s on 2 busy cores (256x192 takes ~100 s).
+    params.write_text("recalibrator:\n  ros__parameters:\n    net_width: 128\n    net_height: 96\n")
     out = run_cli("replay", str(bag), "--report", str(report), "--params", str(params), "--camera-model", "ds",
                   "--model", str(BUNDLED), "--device", "cpu", "-q", timeout=400)
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
@@ -161,11 +162,27 @@ def test_fisheye_replay_reports_native_parameters_and_the_equidistant_fit(fishey
     assert all("xi" in g["candidate"] for g in r["gate"]) and all(g["reason"] for g in r["gate"])
 
 
-@pytest.mark.xfail(strict=True, reason="known gap: the bundled model was trained on pinhole images only; on this DS "
-                   "bag its depth and pose are wrong (measured, bench/results/fisheye.json 'online': fx stays 10 % "
-                   "off or drifts to +27 %), while the same calibrator with true depth and pose ends within 1 %")
+@pytest.mark.xfail(strict=True, reason="known gap: the bundled model was trained on pinhole images only, and its depth "
+                   "and pose on a fisheye are too wrong: here (net 128x96) the gate holds and fx stays 10 % off; at "
+                   "net 256x192 this bag ends fx +1.3 % but cx +10.9 px, a 640x480 bag fx +10 %. The same calibrator "
+                   "with true depth and pose: fx +0.8 % (test above), see bench/results/fisheye.json 'online'")
 def test_fisheye_replay_with_the_bundled_model_ends_within_3_percent_on_fx(fisheye_replay):
-    assert abs(fisheye_replay["error"]["fx_pct"]) < 3.0, fisheye_replay["final"]
+    # The criterion (fx within 3 %) and, as for pinhole replays (test_replay.py), a principal point that
+    # did not wander off: an fx that lands by chance while cx is 10 px off is not a calibration.
+    e = fisheye_replay["error"]
+    assert abs(e["fx_pct"]) < 3.0 and abs(e["cx_px"]) < 5.0 and abs(e["cy_px"]) < 5.0, fisheye_replay["final"]
+
+
+def test_replay_of_an_equidistant_bag_needs_a_fisheye_camera_model(tmp_path, capsys):
+    from selfcal_ros.cli import main
+
+    bag = tmp_path / "fe.mcap"
+    assert main(["synth", str(bag), "--camera-model", "ucm", "--frames", "2", "--width", "64", "--height", "48"]) == 0
+    capsys.readouterr()
+    assert main(["replay", str(bag), "--report", str(tmp_path / "r.json"), "--device", "cpu", "-q"]) == 2
+    err = capsys.readouterr().err
+    assert "equidistant" in err and "--camera-model" in err and "Traceback" not in err
+    assert not (tmp_path / "r.json").exists()
 
 
 # -- the node ------------------------------------------------------------------------------------------------------

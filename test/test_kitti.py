@@ -40,7 +40,8 @@ def test_kitti2bag_78_frames(kitti_drive, tmp_path, storage):
     np.testing.assert_allclose(_fx_fy_cx_cy(truth), KITTI_K, rtol=0, atol=1e-9)
     assert (truth["width"], truth["height"]) == (1242, 375)
     nominal = _fx_fy_cx_cy(read_camera_info(out, INFO_TOPIC))
-    np.testing.assert_allclose(np.abs(np.array(nominal) / KITTI_K - 1), 0.02, rtol=1e-9)
+    # focal off by the error (fx and fy alike), principal point by a fifth of it (data.camerainfo.perturb_K)
+    np.testing.assert_allclose(np.abs(np.array(nominal) / KITTI_K - 1), [0.02, 0.02, 0.004, 0.004], rtol=1e-9)
 
 
 def _grey_drive(kitti_drive: Path, root: Path, frames: int = 3, calib_text: str | None = None) -> Path:

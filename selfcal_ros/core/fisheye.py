@@ -16,6 +16,8 @@ import torch
 from selfcal_ros.core.camera import CAMERA_MODELS, CameraModel
 
 _EPS = 1e-9
+# Square roots in unproject clamp at _EPS, not 0: sqrt'(0) is infinite, and on the image-domain boundary (or at a
+# masked pixel outside it) inf x 0 made NaN gradients for the whole camera (measured: one round in 23 rolled back).
 
 
 def _split(params: torch.Tensor, n: int) -> list[torch.Tensor]:
@@ -89,7 +91,7 @@ class UCMModel(FisheyeModel):
         r2 = mx * mx + my * my
         xi = alpha / (1 - alpha)
         # Lift onto the unit sphere (Mei): the larger root of the sphere-line intersection.
-        k = (xi + (1 + (1 - xi * xi) * r2).clamp(min=0).sqrt()) / (1 + r2)
+        k = (xi + (1 + (1 - xi * xi) * r2).clamp(min=_EPS).sqrt()) / (1 + r2)
         return torch.cat([k * mx, k * my, k - xi], dim=1)
 
     def unproject_valid(self, pix: torch.Tensor, params: torch.Tensor) -> torch.Tensor:
@@ -125,7 +127,7 @@ class EUCMModel(FisheyeModel):
         alpha, beta = _split(params[:, 4:], 2)
         mx, my = self._normalised(pix, params)
         r2 = mx * mx + my * my
-        root = (1 - (2 * alpha - 1) * beta * r2).clamp(min=0).sqrt()
+        root = (1 - (2 * alpha - 1) * beta * r2).clamp(min=_EPS).sqrt()
         mz = (1 - beta * alpha * alpha * r2) / (alpha * root + (1 - alpha))
         ray = torch.cat([mx, my, mz], dim=1)
         return ray / ray.norm(dim=1, keepdim=True).clamp(min=_EPS)
@@ -167,9 +169,9 @@ class DoubleSphereModel(FisheyeModel):
         xi, alpha = _split(params[:, 4:], 2)
         mx, my = self._normalised(pix, params)
         r2 = mx * mx + my * my
-        mz = (1 - alpha * alpha * r2) / (alpha * (1 - (2 * alpha - 1) * r2).clamp(min=0).sqrt() + 1 - alpha)
+        mz = (1 - alpha * alpha * r2) / (alpha * (1 - (2 * alpha - 1) * r2).clamp(min=_EPS).sqrt() + 1 - alpha)
         # Back from the second sphere to the first: scale onto it, then shift by xi along z (a unit ray).
-        k = (mz * xi + (mz * mz + (1 - xi * xi) * r2).clamp(min=0).sqrt()) / (mz * mz + r2)
+        k = (mz * xi + (mz * mz + (1 - xi * xi) * r2).clamp(min=_EPS).sqrt()) / (mz * mz + r2)
         return torch.cat([k * mx, k * my, k * mz - xi], dim=1)
 
     def unproject_valid(self, pix: torch.Tensor, params: torch.Tensor) -> torch.Tensor:
