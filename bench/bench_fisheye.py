@@ -17,7 +17,9 @@
   node does), replay's schedule, net --online-net: with the bundled model's depth and pose, and with ground-truth
   depth and/or pose handed to add_frame (bench/diagnose.py's ablation), and with the fisheye PnP pose start
   switched off (the pose net's motion as the start instead): final fx error %, shape errors, accepted rounds.
-  It also times one fine-tuning round, fisheye vs pinhole, at the same net size.
+  It also times one fine-tuning round, fisheye vs pinhole, at the same net size; measures the bundled model's
+  depth AbsRel on fisheye against pinhole images (depth_absrel: why it fails); and runs `selfcal synth
+  --camera-model ds` + `selfcal replay --camera-model ds` on a 320x240 bag at net 128x96 and 256x192 (replay_cli).
 The machine is shared: the load average is recorded; compare times only within one run.
 """
 from __future__ import annotations
@@ -205,6 +207,32 @@ def online(args, out: dict) -> None:
         cal.run_round()
         times[m] = round((time.perf_counter() - t) / cfg.steps_per_round * 1e3, 1)
     out["online"]["round_ms_per_step"] = times
+    out["online"]["replay_cli"] = replay_cli()
+
+
+def replay_cli(frames: int = 24) -> dict:
+    """`selfcal synth --camera-model ds` then `selfcal replay --camera-model ds` (bundled model) at two net sizes."""
+    import subprocess
+    import tempfile
+
+    res = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        bag = Path(tmp) / "ds.mcap"
+        cli = [sys.executable, "-m", "selfcal_ros.cli"]
+        subprocess.run([*cli, "synth", str(bag), "--camera-model", "ds", "--frames", str(frames), "--width", "320",
+                        "--height", "240", "--nominal-error", "0.1"], check=True, capture_output=True)
+        for nw, nh in ((128, 96), (256, 192)):
+            params, report = Path(tmp) / f"p{nw}.yaml", Path(tmp) / f"r{nw}.json"
+            params.write_text(f"recalibrator:\n  ros__parameters:\n    net_width: {nw}\n    net_height: {nh}\n")
+            subprocess.run([*cli, "replay", str(bag), "--report", str(report), "--params", str(params),
+                            "--camera-model", "ds", "--device", "cpu", "-q"], check=True, capture_output=True)
+            r = json.loads(report.read_text())
+            e = r["error"]
+            res[f"selfcal replay, bundled model, 320x240 bag ({frames} frames), net {nw}x{nh}"] = {
+                "fx_pct": round(e["fx_pct"], 3), "cx_px": round(e["cx_px"], 2), "cy_px": round(e["cy_px"], 2),
+                "xi_abs": round(e["xi_abs"], 4), "alpha_abs": round(e["alpha_abs"], 4), "rounds": r["rounds"],
+                "accepted": sum(g["accepted"] for g in r["gate"]), "wall_s": round(r["wall_s"], 1)}
+    return res
 
 
 def main(argv: list[str] | None = None) -> int:

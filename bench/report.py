@@ -323,7 +323,8 @@ def fisheye_section(doc: dict[str, Any]) -> list[str]:
     if runs:
         rows = [[name, r.get("fx_pct"), r.get("cx_px"), r.get("cy_px"),
                  ", ".join(f"{n[:-4]} {fmt(v, 3)}" for n, v in r.items() if n.endswith("_abs")),
-                 f"{r.get('accepted')}/{r.get('rounds')}", r.get("wall_s")] for name, r in runs.items()]
+                 f"{r.get('accepted')}/{r.get('rounds')}", r.get("wall_s")]
+                for name, r in {**runs, **(online.get("replay_cli") or {})}.items()]
         out += ["### The online calibrator on a fisheye sequence (the replay path)", "",
                 f"OnlineCalibrator (camera_model {online.get('camera_model')}, replay's schedule, net "
                 f"{online.get('net')}) on a synthetic `turns` sequence at {online.get('size')}, "
@@ -332,6 +333,13 @@ def fisheye_section(doc: dict[str, Any]) -> list[str]:
                 f"(`{Path(str(online.get('model', ''))).name}`, trained on pinhole images only) or with ground "
                 "truth handed to add_frame. Final published errors (shape: absolute).", ""]
         out += table(["depth / pose", "fx %", "cx px", "cy px", "shape", "accepted / rounds", "wall s"], rows) + [""]
+        dq = online.get("depth_absrel") or {}
+        if dq:
+            out += ["Why the bundled model fails here: its depth (median-scaled, sky excluded) has AbsRel "
+                    + "; ".join(f"{fmt(r.get('absrel'), 3)} on {m} images ({r.get('image')} at net {r.get('net')})"
+                                for m, r in dq.items())
+                    + ". With true depth the PnP-on-rays start gets part of the way, with true depth and pose the "
+                    "same calibrator converges; the pose-net start (no PnP) never passes the gate.", ""]
     return out
 
 

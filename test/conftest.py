@@ -58,3 +58,18 @@ def wait_for(predicate, timeout: float, interval: float = 0.05, what: str = "con
 def run_cli(*args: str, env: dict | None = None, timeout: float = 300) -> subprocess.CompletedProcess:
     """Run `selfcal ARGS...` from the venv and capture its output."""
     return subprocess.run([str(BIN / "selfcal"), *args], capture_output=True, text=True, env=env, timeout=timeout)
+
+
+@pytest.fixture
+def ros_ctx(ros_env, monkeypatch):
+    """An rclpy context of this test alone (own domain id, HOME, log dir); no signal handlers in pytest."""
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.signals import SignalHandlerOptions
+
+    for k in ("HOME", "ROS_LOG_DIR", "ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE"):
+        monkeypatch.setenv(k, ros_env[k])
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=int(ros_env["ROS_DOMAIN_ID"]), signal_handler_options=SignalHandlerOptions.NO)
+    yield ctx
+    ctx.try_shutdown()

@@ -191,20 +191,6 @@ from ros_helper import image_msg, in_process_node  # noqa: E402
 from test_node_services import tiny_model  # noqa: E402,F401  (fixture)
 
 
-@pytest.fixture
-def ros_ctx(ros_env, monkeypatch):
-    import rclpy
-    from rclpy.context import Context
-    from rclpy.signals import SignalHandlerOptions
-
-    for k in ("HOME", "ROS_LOG_DIR", "ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE"):
-        monkeypatch.setenv(k, ros_env[k])
-    ctx = Context()
-    rclpy.init(context=ctx, domain_id=int(ros_env["ROS_DOMAIN_ID"]), signal_handler_options=SignalHandlerOptions.NO)
-    yield ctx
-    ctx.try_shutdown()
-
-
 def _info_msg(info: dict):
     from selfcal_ros.ros_convert import dict_to_camera_info
 

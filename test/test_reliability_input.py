@@ -22,21 +22,6 @@ W, H = 320, 96
 NOMINAL = (W, H, 190.0, 188.0, 160.0, 48.0)
 
 
-@pytest.fixture
-def ros_ctx(ros_env, monkeypatch):
-    """An rclpy context of this test alone (own domain id, HOME, log dir); no signal handlers in pytest."""
-    import rclpy
-    from rclpy.context import Context
-    from rclpy.signals import SignalHandlerOptions
-
-    for k in ("HOME", "ROS_LOG_DIR", "ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE"):
-        monkeypatch.setenv(k, ros_env[k])
-    ctx = Context()
-    rclpy.init(context=ctx, domain_id=int(ros_env["ROS_DOMAIN_ID"]), signal_handler_options=SignalHandlerOptions.NO)
-    yield ctx
-    ctx.try_shutdown()
-
-
 @pytest.fixture(scope="module")
 def frames() -> np.ndarray:
     """12 moving synthetic frames (turns, ~1.5 px of motion per frame at the 64x64 net size)."""

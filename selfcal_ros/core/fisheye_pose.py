@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from selfcal_ros.core.fisheye_camera import FisheyeCamera
-from selfcal_ros.core.pose_init import MIN_POINTS, track
+from selfcal_ros.core.pose_init import MIN_POINTS, track, tracked_with_values
 
 MAX_ANGLE_DEG = 60.0
 
@@ -51,13 +51,10 @@ def pnp_pose_model(grey_tgt: np.ndarray, grey_src: np.ndarray, range_tgt: np.nda
     """T_src_tgt as (rotation vector (3,), translation (3,)) in the range's units, or None (too few inliers).
 
     grey_* (h, w) uint8, range_tgt (h, w) distance along the ray of the target, cam at (w, h), lens (h, w) bool."""
-    p_tgt, p_src = track(grey_tgt, grey_src)
-    if len(p_tgt) < MIN_POINTS:
+    tracked = tracked_with_values(grey_tgt, grey_src, range_tgt)
+    if tracked is None:
         return None
-    h, w = range_tgt.shape
-    ui = np.clip(np.round(p_tgt[:, 0]).astype(int), 0, w - 1)
-    vi = np.clip(np.round(p_tgt[:, 1]).astype(int), 0, h - 1)
-    r = range_tgt[vi, ui].astype(np.float64)
+    p_tgt, p_src, r = tracked
     rays_t, ok_t = _rays(cam, p_tgt)
     rays_s, ok_s = _rays(cam, p_src)
     q_src, ok_p = _plane(rays_s)

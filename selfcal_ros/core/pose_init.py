@@ -26,18 +26,28 @@ def track(grey_a: np.ndarray, grey_b: np.ndarray, max_points: int = 400) -> tupl
     return pts[good, 0], fwd[good, 0]
 
 
+def tracked_with_values(grey_tgt: np.ndarray, grey_src: np.ndarray, values_tgt: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Corners tracked from target to source and the target map (depth or range) at them, float64; None when
+    fewer than MIN_POINTS tracks survive. -> (N, 2) in target, (N, 2) in source, (N,) values."""
+    p_tgt, p_src = track(grey_tgt, grey_src)
+    if len(p_tgt) < MIN_POINTS:
+        return None
+    h, w = values_tgt.shape
+    ui = np.clip(np.round(p_tgt[:, 0]).astype(int), 0, w - 1)
+    vi = np.clip(np.round(p_tgt[:, 1]).astype(int), 0, h - 1)
+    return p_tgt, p_src, values_tgt[vi, ui].astype(np.float64)
+
+
 def pnp_pose(grey_tgt: np.ndarray, grey_src: np.ndarray, depth_tgt: np.ndarray,
              K: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     """T_src_tgt as (rotation vector (3,), translation (3,)) in the depth's units, or None when too few inliers.
 
     grey_* (h, w) uint8, depth_tgt (h, w) z-depth of the target, K (3, 3) at that size."""
-    p_tgt, p_src = track(grey_tgt, grey_src)
-    if len(p_tgt) < MIN_POINTS:
+    tracked = tracked_with_values(grey_tgt, grey_src, depth_tgt)
+    if tracked is None:
         return None
-    h, w = depth_tgt.shape
-    ui = np.clip(np.round(p_tgt[:, 0]).astype(int), 0, w - 1)
-    vi = np.clip(np.round(p_tgt[:, 1]).astype(int), 0, h - 1)
-    z = depth_tgt[vi, ui].astype(np.float64)
+    p_tgt, p_src, z = tracked
     keep = np.isfinite(z) & (z > 0)
     if keep.sum() < MIN_POINTS:
         return None
