@@ -19,7 +19,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from conftest import BIN, REPO, wait_for  # noqa: E402
 from ros_helper import image_msg, in_process_node, info_msg  # noqa: E402
 from test_node_services import HELPER, tiny_model  # noqa: E402,F401  (fixture)
-from test_reliability_input import frames, ros_ctx  # noqa: E402,F401  (fixtures)
+from test_reliability_input import frames  # noqa: E402,F401  (fixture; ros_ctx comes from conftest)
 
 from selfcal_ros.core.camera import PinholeCamera  # noqa: E402
 

@@ -21,7 +21,6 @@ sys.path.insert(0, str(Path(__file__).parent))
 from conftest import BIN, wait_for  # noqa: E402
 from ros_helper import in_process_node, info_msg  # noqa: E402
 from test_node_services import HELPER, tiny_model  # noqa: E402,F401  (fixture)
-from test_reliability_input import ros_ctx  # noqa: E402,F401  (fixture)
 
 from selfcal_ros.core.camera import PinholeCamera  # noqa: E402
 
