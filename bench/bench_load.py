@@ -24,6 +24,9 @@ import tempfile
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from measure import bench_publisher  # noqa: E402
+
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 RSS_FLAT_PCT = 5.0
@@ -52,8 +55,6 @@ def run(seconds: float, rate: float, width: int, height: int, model: str, node_p
         warmup_frac: float, domain_id: int, window_s: float = 60.0) -> dict:
     import numpy as np
     import rclpy
-    from diagnostic_msgs.msg import DiagnosticArray
-    from rclpy.qos import qos_profile_sensor_data
     from sensor_msgs.msg import CameraInfo, Image
 
     from selfcal_ros.data.synthetic import generate
@@ -72,12 +73,7 @@ def run(seconds: float, rate: float, width: int, height: int, model: str, node_p
         node = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         os.environ.update(ROS_DOMAIN_ID=env["ROS_DOMAIN_ID"], ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
         rclpy.init(domain_id=domain_id)
-        pub_node = rclpy.create_node("bench_load_publisher")
-        img_pub = pub_node.create_publisher(Image, "/camera/image_raw", qos_profile_sensor_data)
-        info_pub = pub_node.create_publisher(CameraInfo, "/camera/camera_info", qos_profile_sensor_data)
-        diag: dict = {}
-        pub_node.create_subscription(DiagnosticArray, "/diagnostics", lambda m: diag.update(
-            {kv.key: kv.value for s in m.status if s.name.startswith("recalibrator") for kv in s.values}), 10)
+        pub_node, img_pub, info_pub, diag = bench_publisher("bench_load_publisher")
         deadline = time.monotonic() + 120
         while img_pub.get_subscription_count() == 0 and time.monotonic() < deadline and node.poll() is None:
             rclpy.spin_once(pub_node, timeout_sec=0.1)

@@ -18,6 +18,9 @@ import tempfile
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from measure import bench_publisher  # noqa: E402
+
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 
@@ -103,8 +106,6 @@ def bench_latency(model: str, rates: list[float], seconds: float) -> dict:
     and reads the node's own callback timing and drop counters from /diagnostics."""
     import numpy as np
     import rclpy
-    from diagnostic_msgs.msg import DiagnosticArray
-    from rclpy.qos import qos_profile_sensor_data
     from sensor_msgs.msg import CameraInfo, Image
 
     from selfcal_ros.data.synthetic import generate
@@ -121,12 +122,7 @@ def bench_latency(model: str, rates: list[float], seconds: float) -> dict:
             node = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             os.environ["ROS_DOMAIN_ID"] = env["ROS_DOMAIN_ID"]
             rclpy.init()
-            pub_node = rclpy.create_node("bench_publisher")
-            img_pub = pub_node.create_publisher(Image, "/camera/image_raw", qos_profile_sensor_data)
-            info_pub = pub_node.create_publisher(CameraInfo, "/camera/camera_info", qos_profile_sensor_data)
-            diag: dict = {}
-            pub_node.create_subscription(DiagnosticArray, "/diagnostics", lambda m: diag.update(
-                {kv.key: kv.value for s in m.status if s.name.startswith("recalibrator") for kv in s.values}), 10)
+            pub_node, img_pub, info_pub, diag = bench_publisher("bench_publisher")
             deadline = time.monotonic() + 60
             while img_pub.get_subscription_count() == 0 and time.monotonic() < deadline:
                 rclpy.spin_once(pub_node, timeout_sec=0.1)

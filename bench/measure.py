@@ -98,3 +98,20 @@ def cpu_model() -> str:
     except OSError:
         pass
     return ""
+
+
+def bench_publisher(name: str):
+    """A publisher node for the node benchmarks (rclpy already initialised): (node, image publisher, camera_info
+    publisher, diag), where diag is kept updated with the recalibrator's latest /diagnostics key-values."""
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.qos import qos_profile_sensor_data
+    from sensor_msgs.msg import CameraInfo, Image
+
+    node = rclpy.create_node(name)
+    img_pub = node.create_publisher(Image, "/camera/image_raw", qos_profile_sensor_data)
+    info_pub = node.create_publisher(CameraInfo, "/camera/camera_info", qos_profile_sensor_data)
+    diag: dict = {}
+    node.create_subscription(DiagnosticArray, "/diagnostics", lambda m: diag.update(
+        {kv.key: kv.value for s in m.status if s.name.startswith("recalibrator") for kv in s.values}), 10)
+    return node, img_pub, info_pub, diag

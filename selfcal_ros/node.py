@@ -486,7 +486,7 @@ class RecalibratorNode(Node):
                                                    "images are skipped")
                 return
             before = self.calibrator.image_size
-            if self.calibrator.add_frame(stamp, image):
+            if self.calibrator.add_frame(stamp, image, content_checked=True):
                 self.keyframe_stamp = stamp
             self.frame_id, self.last_stamp = frame_id, stamp
         except UserError as e:

@@ -36,14 +36,19 @@ def info_msg(w: int, h: int, fx: float, fy: float, cx: float, cy: float) -> Came
     return m
 
 
+def _dump_json(record: dict, out: str) -> None:
+    """Write atomically, so the test process polling `out` never reads half a file."""
+    tmp = out + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(record, f)
+    os.replace(tmp, out)
+
+
 def listen(node, out: str, seconds: float, nominal: list[float] | None) -> None:
     record = {"infos": [], "diagnostics": {}}
 
     def dump():
-        tmp = out + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump(record, f)
-        os.replace(tmp, out)
+        _dump_json(record, out)
 
     def on_info(m: CameraInfo):
         record["infos"].append({"width": m.width, "height": m.height, "k": list(m.k), "p": list(m.p),
@@ -130,10 +135,7 @@ def watch(node, out: str, seconds: float) -> None:
     record: dict = {"infos": [], "diagnostics": []}
 
     def dump():
-        tmp = out + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump(record, f)
-        os.replace(tmp, out)
+        _dump_json(record, out)
 
     def on_info(m: CameraInfo):
         record["infos"].append({"width": m.width, "height": m.height, "k": list(m.k)})

@@ -303,8 +303,11 @@ class OnlineCalibrator:
 
     # -- input ---------------------------------------------------------------------------------------------
     def add_frame(self, stamp: float, image: np.ndarray, depth: np.ndarray | None = None,
-                  T_world_cam: np.ndarray | None = None) -> bool:
+                  T_world_cam: np.ndarray | None = None, content_checked: bool = False) -> bool:
         """image (H, W, 3) uint8 RGB at stamp (s) -> True if kept as a keyframe.
+
+        content_checked: the caller already rejected blank / clipped frames (keyframes.frame_problem), e.g. the node,
+        which counts and logs them itself; otherwise they are skipped here with an event.
 
         depth (H, W) z-depth and T_world_cam (4, 4) are optional known values (a depth sensor, ground truth in
         tests): when given they replace the depth net / the pose net for triplets around this frame."""
@@ -332,7 +335,7 @@ class OnlineCalibrator:
             elif self._last_stamp is not None and stamp == self._last_stamp:
                 return False  # a repeated message
             self._last_stamp = stamp
-        problem = frame_problem(image)
+        problem = None if content_checked else frame_problem(image)
         if problem is not None:
             with self._lock:
                 self._events.append(f"frame at {stamp:.3f} s skipped: {problem}")
