@@ -8,6 +8,11 @@ recalibrator:
     net_width: 0
     net_height: 0
     calibration_file: ""
+    estimator: auto
+    ba_shape: false
+    track_max_width: 1280
+    ba_prior_weight: 0.01
+    ba_huber_px: 1.0
     steps_per_round: 10
     triplets_per_step: 4
     buffer_size: 64
@@ -26,6 +31,7 @@ recalibrator:
     max_deviation: 0.3
     min_loss_gain: 0.0
     min_change: 0.001
+    max_uncertainty: 0.02
     aggregate_rounds: 5
     holdout_every: 4
     holdout_triplets: 8

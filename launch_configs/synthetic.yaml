@@ -8,6 +8,11 @@ recalibrator:
     camera_model: pinhole
     net_width: 0
     net_height: 0
+    estimator: auto
+    ba_shape: false
+    track_max_width: 1280
+    ba_prior_weight: 0.01
+    ba_huber_px: 1.0
     steps_per_round: 10
     triplets_per_step: 4
     buffer_size: 64
@@ -25,6 +30,7 @@ recalibrator:
     stability_tol: 0.005
     max_deviation: 0.3
     min_loss_gain: 0.0
+    max_uncertainty: 0.02
     aggregate_rounds: 5
     keyframes_per_round: 2
     idle_rounds: 5

@@ -35,7 +35,20 @@ PARAMS: tuple[ParamSpec, ...] = (
               "height", 0, 1024, read_only=True, step=32),
     ParamSpec("calibration_file", "", "camera_info YAML where accepted calibrations are persisted; empty = "
               "$HOME/.ros/selfcal_ros/<camera_name>.yaml"),
-    ParamSpec("steps_per_round", 10, "Fine-tuning steps in one round", 1, 1000),
+    ParamSpec("estimator", "auto", "How a round estimates K: bundle (sparse bundle adjustment of corners tracked "
+              "through each triplet, free poses and corner depths, the learned depth as prior), photometric (the "
+              "IntrinsicNet fine-tuned on the photometric loss); auto = bundle",
+              choices=("auto", "bundle", "photometric"), read_only=True),
+    ParamSpec("ba_shape", False, "Bundle estimator, fisheye: also learn the shape parameters (alpha, beta, xi); "
+              "off = they keep the published values (fx and the shape trade, see the README)"),
+    ParamSpec("track_max_width", 1280, "Bundle estimator: corners are tracked at the image size, downscaled to at "
+              "most this width; 0 = always the image size", 0, 16384, read_only=True),
+    ParamSpec("ba_prior_weight", 0.01, "Bundle estimator: weight of the learned depth prior, (log z - log z_net)^2 "
+              "per corner against a squared pixel of reprojection error", 0.0, 100.0),
+    ParamSpec("ba_huber_px", 1.0, "Bundle estimator: Huber threshold of the reprojection error (tracking pixels)",
+              0.01, 100.0),
+    ParamSpec("steps_per_round", 10, "Steps in one round: photometric fine-tuning steps, or Levenberg-Marquardt "
+              "iterations of the bundle estimator", 1, 1000),
     ParamSpec("triplets_per_step", 4, "Triplets per fine-tuning batch", 1, 64),
     ParamSpec("buffer_size", 64, "Most triplets kept in the buffer (oldest dropped)", 3, 10000),
     ParamSpec("lr_intrinsics", 1e-2, "Adam learning rate of the IntrinsicNet", 0.0, 1.0),
@@ -45,8 +58,9 @@ PARAMS: tuple[ParamSpec, ...] = (
               "pose net; the A/B test then re-fits the held-out poses for each K"),
     ParamSpec("lr_pose_refine", 1e-4, "Adam learning rate of the per-triplet poses (rad, depth units)", 0.0, 1.0),
     ParamSpec("ab_pose_steps", 20, "Pose-only refinement steps per camera in the A/B test", 0, 1000),
-    ParamSpec("min_principal_point_fov_deg", 40.0, "cx / cy is held at its published value when the image spans "
-              "less field of view than this along its axis (too narrow to observe it); 0 = always learn", 0.0, 180.0),
+    ParamSpec("min_principal_point_fov_deg", 40.0, "Photometric estimator: cx / cy is held at its published value "
+              "when the image spans less field of view than this along its axis (too narrow to observe it); 0 = "
+              "always learn", 0.0, 180.0),
     ParamSpec("min_keyframe_motion_px", 1.0, "Median image motion (px at net size) below which a frame is skipped",
               0.0, 100.0),
     ParamSpec("max_time_gap_s", 0.5, "Largest gap between frames of one triplet", 0.001, 60.0),
@@ -60,6 +74,8 @@ PARAMS: tuple[ParamSpec, ...] = (
               "yaw for fx, pitch for fy, any rotation for cx and cy", 0.0, 10.0),
     ParamSpec("min_change", 0.001, "Proposals closer than this (relative to fx) to the published K are held",
               0.0, 1.0),
+    ParamSpec("max_uncertainty", 0.02, "Bundle estimator: largest 1-sigma of a changed parameter (relative to fx; "
+              "cx, cy in pixels / fx) from the adjustment's normal equations", 0.0, 1.0),
     ParamSpec("aggregate_rounds", 5, "Rounds whose estimates are combined (median) into the candidate", 1, 100),
     ParamSpec("holdout_every", 4, "Every n-th triplet is held out of training for the A/B test", 2, 100),
     ParamSpec("holdout_triplets", 8, "Most recent held-out triplets the A/B test uses", 1, 100),

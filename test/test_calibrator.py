@@ -1,5 +1,6 @@
-"""OnlineCalibrator mechanics with known depth and poses (so only K is learned): it converges, the gate accepts,
-bad input is handled, reset / set_reference work. The learned-depth path is covered by test_replay.py."""
+"""OnlineCalibrator mechanics with known depth and poses (so only K is learned, photometric estimator): it
+converges, the gate accepts, bad input is handled, reset / set_reference work. The bundle estimator is covered by
+test_bundle.py, the learned-depth path by test_replay.py."""
 from __future__ import annotations
 
 import numpy as np
@@ -25,7 +26,9 @@ def seq():
 def make(seq, **kw) -> OnlineCalibrator:
     torch.manual_seed(0)
     model = SelfCalModel(ModelConfig(width=160, height=64))   # random nets: depth and pose come from the oracle
-    # Known poses pin cy, so the narrow-field-of-view hold (for free poses) is off here unless a test sets it.
+    # The photometric estimator uses known poses as given (the bundle estimator, tested in test_bundle.py, frees
+    # them). Known poses pin cy, so the narrow-field-of-view hold (for free poses) is off unless a test sets it.
+    kw.setdefault("estimator", "photometric")
     kw.setdefault("min_principal_point_fov_deg", 0.0)
     cfg = CalibratorConfig(net_width=0, net_height=0, steps_per_round=12, triplets_per_step=4,
                            aspect_tie=False, gate=GateConfig(aspect_tie=False), **kw)

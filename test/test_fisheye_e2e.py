@@ -97,8 +97,10 @@ def test_fisheye_calibrator_with_true_depth_and_pose_recovers_fx_from_a_10_perce
     seq = generate("turns", frames=14, seed=0, width=256, height=192, camera_model="ds", nominal_error=0.10)
     nominal = camera_from_info(seq.camera_info(nominal=True), "ds")     # the bag's equidistant info, converted
     assert abs(nominal.fx / seq.camera.fx - 1) == pytest.approx(0.10, abs=1e-3)
+    # The photometric estimator: it uses the known poses as given and learns the shape parameters too (the bundle
+    # estimator frees the poses and holds the shape by default; see test_bundle.py and the replay test below).
     params = {**defaults(), "camera_model": "ds", "net_width": 256, "net_height": 192, "device": "cpu",
-              "steps_per_round": 12}
+              "steps_per_round": 12, "estimator": "photometric"}
     cal, ests = _drive(params, seq, nominal, random_nets)
     pub, true = cal.published, seq.camera
     assert isinstance(pub, FisheyeCamera) and pub.model == "ds" and (pub.width, pub.height) == (256, 192)
@@ -162,13 +164,11 @@ def test_fisheye_replay_reports_native_parameters_and_the_equidistant_fit(fishey
     assert all("xi" in g["candidate"] for g in r["gate"]) and all(g["reason"] for g in r["gate"])
 
 
-@pytest.mark.xfail(strict=True, reason="known gap: the bundled model was trained on pinhole images only, and its depth "
-                   "and pose on a fisheye are too wrong: here (net 128x96) the gate holds and fx stays 10 % off; at "
-                   "net 256x192 this bag ends fx +1.3 % but cx +10.9 px, a 640x480 bag fx +10 %. The same calibrator "
-                   "with true depth and pose: fx +0.8 % (test above), see bench/results/fisheye.json 'online'")
 def test_fisheye_replay_with_the_bundled_model_ends_within_3_percent_on_fx(fisheye_replay):
     # The criterion (fx within 3 %) and, as for pinhole replays (test_replay.py), a principal point that
-    # did not wander off: an fx that lands by chance while cx is 10 px off is not a calibration.
+    # did not wander off: an fx that lands by chance while cx is 10 px off is not a calibration. With the bundle
+    # estimator (shape held at the nominal's) this bag ends fx +0.97 %, cx +2.1 px, cy -0.7 px in ~27 s; the
+    # photometric estimator held it at fx +10 % (the bundled model's depth and pose on a fisheye are too wrong).
     e = fisheye_replay["error"]
     assert abs(e["fx_pct"]) < 3.0 and abs(e["cx_px"]) < 5.0 and abs(e["cy_px"]) < 5.0, fisheye_replay["final"]
 

@@ -39,6 +39,15 @@ def test_ab_test_refuses_a_candidate_that_raises_the_loss():
     assert d.camera == NOMINAL
 
 
+def test_an_uncertain_estimate_is_held():
+    gate = ConfidenceGate(GateConfig(stable_rounds=1, max_uncertainty=0.01), NOMINAL)
+    d = gate.decide(GOOD, NOMINAL, TURN, lower_for(GOOD), uncertainty={"fx": 0.03, "fy": 0.03, "cx": 0.002})
+    assert not d.accepted and "uncertain" in d.reason and "fx 3.00 %" in d.reason and "cx" not in d.reason
+    assert d.camera == NOMINAL
+    d = gate.decide(GOOD, NOMINAL, TURN, lower_for(GOOD), uncertainty={"fx": 0.004, "fy": 0.004, "cx": 0.002})
+    assert d.accepted, d.reason
+
+
 def test_unstable_candidates_are_held():
     gate = ConfidenceGate(GateConfig(stable_rounds=3, stability_tol=0.005), NOMINAL)
     wobble = [GOOD, PinholeCamera(640, 192, 390.0, 390.0, 314.0, 88.0), GOOD]
@@ -66,7 +75,10 @@ def test_unobservable_parameter_keeps_its_published_value():
 def test_observability_rules():
     assert observability({"yaw": 0.5, "pitch": 0.0}, 0.2, aspect_tie=True) == \
         {"fx": True, "fy": True, "cx": True, "cy": True}
+    # Tied, fx and fy are one focal length: pitch observes it as well as yaw, and they are never taken apart.
     assert observability({"yaw": 0.0, "pitch": 0.5}, 0.2, aspect_tie=True) == \
+        {"fx": True, "fy": True, "cx": True, "cy": True}
+    assert observability({"yaw": 0.0, "pitch": 0.5}, 0.2, aspect_tie=False) == \
         {"fx": False, "fy": True, "cx": True, "cy": True}
     assert observability({"yaw": 0.1, "pitch": 0.1}, 0.2, aspect_tie=False) == \
         {"fx": False, "fy": False, "cx": False, "cy": False}

@@ -141,7 +141,11 @@ def nan_on_third_step(*a, **k):                     # steps 1, 2 learn; step 3 d
 if mode == "nan_loss":
     C.photometric_loss = nan_on_third_step
 cal = C.OnlineCalibrator(SelfCalModel(ModelConfig(width=64, height=32)), nominal,
-                         C.CalibratorConfig(net_width=64, net_height=64), depth_fn=depth_fn)
+                         # the photometric estimator's steps are what nan_loss breaks (the bundle's LM only ever
+                         # accepts a finite, lower cost)
+                         C.CalibratorConfig(net_width=64, net_height=64,
+                                            estimator="photometric" if mode == "nan_loss" else "auto"),
+                         depth_fn=depth_fn)
 for i, im in enumerate(seq.images):
     cal.add_frame(0.1 * i, im)
 out = []

@@ -24,9 +24,10 @@ def _needs_model():
         pytest.skip(f"model not found at {MODEL}")
 
 
-def synth(tmp: Path, motion: str, frames: int, error: float = 0.15) -> Path:
+def synth(tmp: Path, motion: str, frames: int, error: float = 0.15, seed: int = 0) -> Path:
     bag = tmp / f"{motion}.mcap"
-    out = run_cli("synth", str(bag), "--motion", motion, "--frames", str(frames), "--nominal-error", str(error))
+    out = run_cli("synth", str(bag), "--motion", motion, "--frames", str(frames), "--nominal-error", str(error),
+                  "--seed", str(seed))
     assert out.returncode == 0, out.stderr
     return bag
 
@@ -42,8 +43,11 @@ def replay(bag: Path, tmp: Path, *extra: str) -> dict:
     return r
 
 
-def test_turns_recalibrate_a_15_percent_wrong_nominal(tmp_path):
-    r = replay(synth(tmp_path, "turns", 60), tmp_path, "--params", SYNTH)
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_turns_recalibrate_a_15_percent_wrong_nominal(tmp_path, seed):
+    """Three scenes and error directions (seed 2's nominal is 15 % short). Measured with the bundle estimator:
+    fx -0.70 / -0.31 / -0.38 %, cx -1.6 / +0.7 / +0.4 px, cy -0.1 / +3.4 / -3.1 px, ~40 s each."""
+    r = replay(synth(tmp_path, "turns", 60, seed=seed), tmp_path, "--params", SYNTH)
     assert abs(r["initial_error"]["fx_pct"]) == pytest.approx(15.0, abs=0.01)
     e = r["error"]
     assert abs(e["fx_pct"]) < 3.0 and abs(e["fy_pct"]) < 3.0, r["final"]

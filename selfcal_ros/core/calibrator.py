@@ -6,9 +6,12 @@ deterministic for a seed. What is learned, and what is frozen (why: CPU budget a
 - pose: the pose encoder is frozen and its features are cached once per keyframe pair; the pose *decoder* is
   fine-tuned (Adam, lr_pose), so pose still adapts to the K being learned at a fraction of the cost
 - K: an IntrinsicNet at the net size, initialised from the published K (Adam, lr_intrinsics)
-Each round = `steps_per_round` steps over random training triplets; the round's estimate is the mean K of its
-second half (Polyak average), the candidate is the median over the last `aggregate_rounds` rounds, and the
-ConfidenceGate decides whether it replaces the published K.
+Each round (estimator "photometric") = `steps_per_round` steps over random training triplets; the round's estimate
+is the mean K of its second half (Polyak average). With the estimator "bundle" (the pinhole default) a round is
+`steps_per_round` Levenberg-Marquardt iterations of a sparse bundle adjustment over all training triplets
+(core/bundle.py: tracked corners, free poses and corner depths, the frozen depth as prior, K shared). Either way the
+candidate is the median over the last `aggregate_rounds` rounds, and the ConfidenceGate decides whether it replaces
+the published K (its A/B test is photometric, on held-out triplets).
 """
 from __future__ import annotations
 
@@ -23,6 +26,7 @@ import cv2
 import numpy as np
 import torch
 
+from selfcal_ros.core.bundle import Tracks, bundle_adjust, track_triplet
 from selfcal_ros.core.camera import CameraModel, PinholeCamera, get_camera_model
 from selfcal_ros.core.fisheye_camera import FisheyeCamera, lens_mask_from_max
 from selfcal_ros.core.fisheye_pose import pnp_pose_model, rotation_rates_model
@@ -50,6 +54,17 @@ class CalibratorConfig:
     # and then crawl back along that flat valley (measured, true depth and pose, DS 256x192: fx 3.3 % off after
     # 132 steps at 1x, 0.8 % at 0.1x). The shape is a property of the lens design, the nominal's is usually close.
     lr_shape_scale: float = 0.1
+    # bundle: sparse bundle adjustment of tracked corners; photometric: the IntrinsicNet on the photometric loss;
+    # auto: bundle. Why: measured on synthetic turns, 15 % wrong nominal, bundled model, 8 seeds: fx within
+    # 0.04-0.9 % (photometric: 0.2-6 %); see core/bundle.py.
+    estimator: str = "auto"
+    # Bundle estimator, fisheye: also learn the shape parameters (else they keep the published values). Why off:
+    # fx and the shape trade (DS: axial focal fx / (1 + xi)); measured, DS 640x480, 38 triplets, 10 % nominal:
+    # 1-sigma of fx 2.4 % with the shape free (fx +3.6 %, true depth) against 0.34 % held (fx -0.4 %, learned depth).
+    ba_shape: bool = False
+    track_max_width: int = 1280         # corners are tracked at the image size, downscaled to at most this width
+    ba_prior_weight: float = 0.01       # (log z - log z_depth_net)^2 against a squared pixel, per corner
+    ba_huber_px: float = 1.0            # robust threshold of the reprojection error, tracking pixels
     steps_per_round: int = 10
     triplets_per_step: int = 4
     buffer_size: int = 64
@@ -197,6 +212,9 @@ class OnlineCalibrator:
         for cam in (nominal, start):
             self._check_camera(cam)
         self.nominal = nominal
+        self.estimator = "bundle" if cfg.estimator == "auto" else cfg.estimator
+        if self.estimator not in ("bundle", "photometric"):
+            raise UserError(f"estimator must be auto, bundle or photometric, got {cfg.estimator!r}")
         self.image_size: tuple[int, int] | None = None  # (width, height) of the incoming images
         self.published = start or nominal
         self._lock = threading.RLock()          # buffer and published K (held briefly)
@@ -238,7 +256,11 @@ class OnlineCalibrator:
             p.requires_grad_(True)
         self.intrinsics = IntrinsicNet(cfg.net_width, cfg.net_height, cfg.camera_model, start,
                                        aspect_tie=cfg.aspect_tie).to(self.device)
-        self.held_axes = narrow_axes(start, cfg.min_principal_point_fov_deg) if not self.fisheye else ()
+        # The principal-point hold is for the photometric estimator (free poses absorb a shift there); the bundle
+        # adjustment learns cy from a 29 deg tall image (measured, 8 seeds: median |cy| error 0.9 px from 2.7 px).
+        self.held_axes = (narrow_axes(start, cfg.min_principal_point_fov_deg)
+                          if self.estimator == "photometric" and not self.fisheye else ())
+        self._ba_camera = start.scaled(cfg.net_width, cfg.net_height)   # float64 warm start of the bundle rounds
         if self.held_axes:
             self.intrinsics.set_frozen(self.held_axes)
         shape = [self.intrinsics.raw[n] for n in self.intrinsics.names[len(PARAM_NAMES):]]
@@ -345,7 +367,8 @@ class OnlineCalibrator:
             keep, _motion = self.selector.offer(grey)
             if not keep:
                 return False
-            kf = Keyframe(self._kf_index, stamp, tensor.to(self.device))
+            kf = Keyframe(self._kf_index, stamp, tensor.to(self.device),
+                          grey=self._track_grey(image) if self.estimator == "bundle" else None)
             self._kf_index += 1
             prev = self._last_kf_grey
             self._last_kf_grey = grey
@@ -369,6 +392,15 @@ class OnlineCalibrator:
             self.keyframes += 1
             self.keyframes_since_round += 1
             return True
+
+    def _track_grey(self, image: np.ndarray) -> np.ndarray:
+        """(H, W, 3) RGB -> grey at the tracking size: the image size, downscaled to at most track_max_width."""
+        grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+        cap = self.config.track_max_width
+        h, w = grey.shape
+        if cap and w > cap:
+            grey = cv2.resize(grey, (cap, max(1, round(h * cap / w))), interpolation=cv2.INTER_AREA)
+        return grey
 
     def ready(self) -> bool:
         """Enough triplets for a round: at least 2 for training and 1 held out for the A/B test."""
@@ -549,14 +581,19 @@ class OnlineCalibrator:
     def held_out_loss(self, camera: Camera, held: list[Triplet] | None = None) -> float:
         """Photometric loss of `camera` (any size) on held-out triplets, with the frozen depth.
 
-        With pose_refine, the poses are first fitted to *this* camera (PnP start at its K, then ab_pose_steps of
-        pose-only refinement): a K is judged with the poses that suit it, so the A/B cannot favour the K that the
-        training poses were co-tuned with."""
+        The poses are first fitted to *this* camera, so that a K is judged with the poses that suit it and the A/B
+        cannot favour the K that the training poses were co-tuned with: with the bundle estimator by ab_pose_steps LM
+        iterations on the tracked corners (K fixed); with pose_refine by a PnP start at its K and ab_pose_steps of
+        photometric pose-only refinement."""
         cfg = self.config
         held = held if held is not None else self.buffer.held_out(cfg.holdout_triplets)
         if not held:
             return float("nan")
         self._fill_caches(held)
+        if self.estimator == "bundle":
+            loss = self._held_out_bundle_loss(camera, held)
+            if loss is not None:
+                return loss
         frames, depth, ident = self._stack(held)
         K = self._net_tensor(camera, len(held))
         kw = self._loss_kw()
@@ -591,11 +628,16 @@ class OnlineCalibrator:
         with self._lock:
             # A target whose depth itself is not finite (a failing depth backend) would diverge every round.
             self.buffer.discard([t for t in batch if not bool(torch.isfinite(t.depth).all())])
+        return self._hold(f"hold: diverged (non-finite loss or gradient at step {step + 1} of the round); learning "
+                          f"state rolled back, {_fmt_cam(self.published)} kept", stamp, event=True)
+
+    def _hold(self, reason: str, stamp: float, event: bool = False) -> Estimate:
+        """A round that produced no estimate: the published K stays, with the reason."""
+        with self._lock:
             self.rounds += 1
             published = self.published
-            reason = (f"hold: diverged (non-finite loss or gradient at step {step + 1} of the round); learning state rolled back, "
-                      f"{_fmt_cam(published)} kept")
-            self._events.append(reason)
+            if event:
+                self._events.append(reason)
             none = {n: False for n in self.param_names}
             decision = GateDecision(False, reason, 0.0, published, published, none)
             return Estimate(self.rounds, stamp, published, published, float("nan"), None, None, {}, none,
@@ -616,6 +658,105 @@ class OnlineCalibrator:
             stamp = self.buffer.triplets[-1].frames[2].stamp
             self.keyframes_since_round = 0
         self._fill_caches(train + held)
+        if self.estimator == "bundle":
+            fit = self._bundle_round(train)
+            if fit is None:
+                return self._hold(f"hold: fewer than 2 training triplets with enough tracked corners for the bundle "
+                                  f"adjustment; {_fmt_cam(self.published)} kept", stamp)
+        else:
+            fit = self._photometric_round(train, stamp)
+            if isinstance(fit, Estimate):
+                return fit
+        raw, loss, rates, uncertainty = fit
+        return self._gate_round(raw, loss, rates, uncertainty, train, held, stamp)
+
+    def _tracked(self, triplets: list[Triplet]) -> list[Triplet]:
+        """The triplets with bundle tracks, tracking each once at first use (PnP start at the current estimate)."""
+        out = []
+        for t in triplets:
+            if "tracks" not in t.cache:
+                greys = tuple(f.grey for f in t.frames)
+                if any(g is None or g.shape != greys[1].shape for g in greys):
+                    t.cache["tracks"] = None
+                else:
+                    h, w = greys[1].shape
+                    t.cache["tracks"] = track_triplet(greys, t.depth[0].cpu().numpy(), self._ba_camera.scaled(w, h),
+                                                      lens=self._lens_at(w, h))
+            if t.cache["tracks"] is not None:
+                out.append(t)
+        return out
+
+    def _lens_at(self, width: int, height: int) -> np.ndarray | None:
+        """A fisheye's image circle (net size, from the keyframes) at another size; None for pinhole."""
+        lens = self._lens_numpy()
+        if lens is None:
+            return None
+        return cv2.resize(lens.astype(np.uint8), (width, height), interpolation=cv2.INTER_NEAREST) > 0
+
+    def _bundle_round(self, train: list[Triplet]
+                      ) -> tuple[Camera, float, dict[str, float], dict[str, float]] | None:
+        """steps_per_round LM iterations over all training triplets' tracks -> (net-size K, photometric loss with
+        the adjusted poses, rotation rates deg/keyframe, 1-sigma per parameter relative to fx), or None when fewer
+        than 2 triplets could be tracked."""
+        cfg = self.config
+        used = self._tracked(train)
+        if len(used) < 2:
+            return None
+        h, w = used[0].frames[1].grey.shape
+        free = tuple(n for n in PARAM_NAMES if n not in self.held_axes)
+        free += self.camera_model.shape_names if self.fisheye and cfg.ba_shape else ()
+        fit = bundle_adjust([t.cache["tracks"] for t in used], self._ba_camera.scaled(w, h), free, cfg.aspect_tie,
+                            cfg.steps_per_round, cfg.ba_prior_weight, cfg.ba_huber_px)
+        self.steps += cfg.steps_per_round
+        raw = fit.camera.scaled(cfg.net_width, cfg.net_height)
+        self._ba_camera = raw
+        self.intrinsics.set_camera(raw)
+        fx = float(fit.K[0, 0])
+        unc = {"fx": fit.std["f"], "fy": fit.std["f"]} if "f" in fit.std else {
+            n: fit.std[n] for n in ("fx", "fy") if n in fit.std}
+        unc.update({n: fit.std[n] / fx for n in ("cx", "cy") if n in fit.std})
+        loss = self._loss_with_tracks(used, raw)
+        return raw, loss, {"yaw": float(fit.rotation_deg[1]), "pitch": float(fit.rotation_deg[0])}, unc
+
+    def _held_out_bundle_loss(self, camera: Camera, held: list[Triplet]) -> float | None:
+        """The A/B loss with the bundle estimator: each held-out triplet's poses and corner depths are fitted to
+        `camera` (ab_pose_steps LM iterations, K fixed), then scored photometrically. None: nothing tracked."""
+        used = self._tracked(held)
+        if not used:
+            return None
+        h, w = used[0].frames[1].grey.shape
+        fitted = [Tracks(tr.p, tr.q, tr.log_depth0, tr.R.copy(), tr.t.copy(), tr.log_depth.copy())
+                  for tr in (t.cache["tracks"] for t in used)]
+        cfg = self.config
+        bundle_adjust(fitted, camera.scaled(w, h), (), cfg.aspect_tie, cfg.ab_pose_steps, cfg.ba_prior_weight,
+                      cfg.ba_huber_px)
+        return self._loss_with_tracks(used, camera, fitted)
+
+    @torch.no_grad()
+    def _loss_with_tracks(self, batch: list[Triplet], camera: Camera, tracks: list[Tracks] | None = None,
+                          chunk: int = 8) -> float:
+        """Mean photometric loss of `camera` on these triplets with bundle-adjusted poses (theirs, or `tracks`)."""
+        tracks = tracks if tracks is not None else [t.cache["tracks"] for t in batch]
+        total = 0.0
+        for i in range(0, len(batch), chunk):
+            part = batch[i:i + chunk]
+            frames, depth, ident = self._stack(part)
+            T = torch.zeros(len(part), 2, 4, 4)
+            for j, tr in enumerate(tracks[i:i + chunk]):
+                T[j, :, :3, :3] = torch.from_numpy(tr.R)
+                T[j, :, :3, 3] = torch.from_numpy(tr.t)
+                T[j, :, 3, 3] = 1.0
+            T = T.to(self.device)
+            per = photometric_loss(frames, depth, T[:, 0], T[:, 1], self._net_tensor(camera, len(part)), ident,
+                                   reduce=False, **self._loss_kw())
+            total += float(per.sum())
+        return total / len(batch)
+
+    def _photometric_round(self, train: list[Triplet], stamp: float
+                           ) -> tuple[Camera, float, dict[str, float], None] | Estimate:
+        """steps_per_round photometric steps -> (net-size camera, mean loss, rotation rates deg/keyframe), or the
+        held Estimate of a diverged round."""
+        cfg = self.config
         kw = self._loss_kw()
         snapshot = self._snapshot()
         losses, values, rots = [], [], []
@@ -644,14 +785,20 @@ class OnlineCalibrator:
             rots.append(rot.detach().abs().reshape(-1, 3).mean(0))
             if step >= cfg.steps_per_round // 2:
                 values.append(self.intrinsics.values().detach().double().cpu().numpy())
+        raw = self._camera(dict(zip(self.param_names, np.mean(values, axis=0).tolist())), cfg.net_width,
+                           cfg.net_height)
+        # axis-angle components: x = pitch (y down, z forward), y = yaw.
+        rate = torch.stack(rots).mean(0) * 180.0 / math.pi
+        return raw, float(np.mean(losses)), {"yaw": float(rate[1]), "pitch": float(rate[0])}, None
+
+    def _gate_round(self, raw: Camera, loss: float, rates: dict[str, float], uncertainty: dict[str, float] | None,
+                    train: list[Triplet], held: list[Triplet], stamp: float) -> Estimate:
+        """Aggregate the round's net-size estimate with the recent ones, check excitation, and let the gate decide."""
+        cfg = self.config
         names = self.param_names
-        raw = self._camera(dict(zip(names, np.mean(values, axis=0).tolist())), cfg.net_width, cfg.net_height)
         self.round_estimates.append(raw)
         med = {n: float(np.median([c.as_dict()[n] for c in self.round_estimates])) for n in names}
         net_candidate = self._camera(med, cfg.net_width, cfg.net_height)
-        # axis-angle components: x = pitch (y down, z forward), y = yaw.
-        rate = torch.stack(rots).mean(0) * 180.0 / math.pi
-        rates = {"yaw": float(rate[1]), "pitch": float(rate[0])}
         # Cross-check with image geometry where measured: a parameter counts as excited only when both agree.
         geo = [f.geo_rot for t in train for f in t.frames[1:] if f.geo_rot is not None and "T" not in t.cache]
         if geo:
@@ -663,7 +810,8 @@ class OnlineCalibrator:
         obs = observability(rates, cfg.gate.min_excitation_deg, cfg.aspect_tie, shape)
         obs = {**obs, **{n: False for n in self.held_axes}}  # held for a narrow field of view
         rot = math.hypot(rates["yaw"], rates["pitch"])
-        excitation = {"fx": rates["yaw"], "fy": max(rates["pitch"], rates["yaw"]) if cfg.aspect_tie else rates["pitch"],
+        focal = max(rates["pitch"], rates["yaw"])
+        excitation = {"fx": focal if cfg.aspect_tie else rates["yaw"], "fy": focal if cfg.aspect_tie else rates["pitch"],
                       "cx": rot, "cy": rot, **{n: rot for n in shape}, **rates}
         with self._lock:
             published = self.published
@@ -671,12 +819,13 @@ class OnlineCalibrator:
         candidate = net_candidate.scaled(*size)
         # Outside the lock: the A/B test costs pose fits, and add_frame (the node's ingest) must not wait on it.
         # published cannot change meanwhile: reset / set_reference wait for the round lock.
-        decision = self.gate.decide(candidate, published, rates, lambda cam: self.held_out_loss(cam, held))
+        decision = self.gate.decide(candidate, published, rates, lambda cam: self.held_out_loss(cam, held),
+                                    uncertainty)
         with self._lock:
             if decision.accepted and self.image_size == size:  # a size change meanwhile rescaled published
                 self.published = decision.camera
             self.rounds += 1
-            return Estimate(self.rounds, stamp, candidate, raw.scaled(*size), float(np.mean(losses)),
+            return Estimate(self.rounds, stamp, candidate, raw.scaled(*size), loss,
                             decision.loss_published, decision.loss_candidate, excitation, obs, decision,
                             self.published)
 

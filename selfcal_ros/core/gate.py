@@ -34,6 +34,7 @@ class GateConfig:
     min_excitation_deg: float = 0.2   # rotation (deg/frame) that makes a parameter observable
     aspect_tie: bool = True           # fy follows fx, so fy is observable whenever fx is
     min_change: float = 0.001         # proposals closer than this (relative to fx) to the published K are held
+    max_uncertainty: float = 0.02     # largest 1-sigma of a changed parameter, relative to fx, where one is estimated
 
 
 @dataclass(frozen=True)
@@ -55,10 +56,12 @@ def observability(excitation: dict[str, float], min_deg: float, aspect_tie: bool
     """Which of fx, fy, cx, cy (and a fisheye's `shape` parameters) the motion makes observable.
     excitation: {"yaw", "pitch"} in deg/frame."""
     yaw, pitch = abs(excitation.get("yaw", 0.0)), abs(excitation.get("pitch", 0.0))
-    fx = yaw >= min_deg
+    fx, fy = yaw >= min_deg, pitch >= min_deg
+    if aspect_tie:      # one focal length: either rotation observes it, and fx, fy never part (the aspect holds)
+        fx = fy = fx or fy
     # A rotation scales image offsets about the principal point, so any rotation pins cx and cy.
     rot = math.hypot(yaw, pitch) >= min_deg
-    return {"fx": fx, "fy": pitch >= min_deg or (aspect_tie and fx), "cx": rot, "cy": rot, **{n: rot for n in shape}}
+    return {"fx": fx, "fy": fy, "cx": rot, "cy": rot, **{n: rot for n in shape}}
 
 
 def names_of(cam) -> tuple[str, ...]:
@@ -126,8 +129,10 @@ class ConfidenceGate:
         return spread
 
     def decide(self, candidate: PinholeCamera, published: PinholeCamera, excitation: dict[str, float],
-               loss_fn: Callable[[PinholeCamera], float]) -> GateDecision:
-        """One decision per round. `candidate`, `published`: at the image size; loss_fn(camera) -> held-out loss.
+               loss_fn: Callable[[PinholeCamera], float], uncertainty: dict[str, float] | None = None
+               ) -> GateDecision:
+        """One decision per round. `candidate`, `published`: at the image size; loss_fn(camera) -> held-out loss;
+        uncertainty: 1-sigma of the round's estimate per parameter relative to fx (the bundle estimator's), or None.
 
         The candidate always enters the stability history, accepted or not."""
         cfg = self.config
@@ -173,6 +178,12 @@ class ConfidenceGate:
         if spread > cfg.stability_tol:
             return hold(f"hold: unstable, spread {100 * spread:.2f} % over {cfg.stable_rounds} rounds "
                         f"> {100 * cfg.stability_tol:.2f} %", math.sqrt(stab_conf * exc_conf) * 0.5, spread=spread)
+
+        unsure = {n: v for n, v in (uncertainty or {}).items() if n in names and not v <= cfg.max_uncertainty}
+        if unsure:
+            text = ", ".join(f"{n} {100 * v:.2f} %" for n, v in unsure.items())
+            return hold(f"hold: uncertain, 1-sigma {text} of fx > {100 * cfg.max_uncertainty:.2f} %",
+                        math.sqrt(stab_conf * exc_conf) * 0.5, spread=spread)
 
         moved = {n: abs(getattr(proposal, n) - getattr(published, n)) / published.fx for n in names
                  if not _is_shape(n)}

@@ -104,6 +104,7 @@ class Keyframe:
     depth: Any = None     # (1, h, w) known z-depth (sensor / ground truth), else None
     pose: Any = None      # (4, 4) known T_world_cam, else None
     geo_rot: tuple[float, float] | None = None   # (|pitch|, |yaw|) deg from the previous keyframe, image geometry
+    grey: Any = None      # (H', W') uint8 at the tracking size (bundle estimator), else None
 
 
 @dataclass(eq=False)

@@ -52,10 +52,19 @@ def pnp_pose(grey_tgt: np.ndarray, grey_src: np.ndarray, depth_tgt: np.ndarray,
     if keep.sum() < MIN_POINTS:
         return None
     rays = np.linalg.solve(K, np.stack([p_tgt[keep, 0], p_tgt[keep, 1], np.ones(int(keep.sum()))]).astype(np.float64))
-    X = (rays * z[keep]).T
-    ok, rvec, tvec, inliers = cv2.solvePnPRansac(X, p_src[keep].astype(np.float64), K.astype(np.float64), None,
-                                                 iterationsCount=100, reprojectionError=1.0, confidence=0.99,
-                                                 flags=cv2.SOLVEPNP_ITERATIVE)
+    got = pnp_inliers((rays * z[keep]).T, p_src[keep].astype(np.float64), K)
+    return None if got is None else got[:2]
+
+
+def pnp_inliers(X: np.ndarray, q: np.ndarray, K: np.ndarray, threshold_px: float = 1.0
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """RANSAC PnP of points X (N, 3) in the target camera seen at pixels q (N, 2) of the source, K (3, 3)
+    -> (rotation vector (3,), translation (3,), inlier mask (N,)) of T_src_tgt, or None when too few inliers."""
+    ok, rvec, tvec, inliers = cv2.solvePnPRansac(X.astype(np.float64), q.astype(np.float64), K.astype(np.float64),
+                                                 None, iterationsCount=100, reprojectionError=threshold_px,
+                                                 confidence=0.99, flags=cv2.SOLVEPNP_ITERATIVE)
     if not ok or inliers is None or len(inliers) < MIN_POINTS:
         return None
-    return rvec[:, 0], tvec[:, 0]
+    mask = np.zeros(len(X), bool)
+    mask[inliers[:, 0]] = True
+    return rvec[:, 0], tvec[:, 0], mask
