@@ -141,8 +141,10 @@ def fisheye_replay(tmp_path_factory) -> dict:
                   "--nominal-error", "0.1")
     assert out.returncode == 0, out.stderr
     params = tmp / "params.yaml"
-    # 128x96: the 4:3 net size that keeps this test ~30 s on 2 busy cores (256x192 takes ~100 s).
-    params.write_text("recalibrator:\n  ros__parameters:\n    net_width: 128\n    net_height: 96\n")
+    # The fisheye launch profile at net 128x96 (its 256x192 suits 640x480 images; this bag is 320x240), which also
+    # keeps this test ~30 s on 2 busy cores.
+    profile = (Path(__file__).parents[1] / "launch_configs" / "fisheye.yaml").read_text()
+    params.write_text(profile.replace("net_width: 256", "net_width: 128").replace("net_height: 192", "net_height: 96"))
     out = run_cli("replay", str(bag), "--report", str(report), "--params", str(params), "--camera-model", "ds",
                   "--model", str(BUNDLED), "--device", "cpu", "-q", timeout=400)
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
@@ -290,6 +292,30 @@ def test_train_camera_model_ds_runs_on_synthetic_fisheye_data(tmp_path):
     summary = json.loads((out / "train.json").read_text())
     assert summary["steps"] == 2 and {"xi", "alpha"} <= set(summary["camera"])
     assert all(np.isfinite(v) for v in summary["losses"].values())
+    from selfcal_ros.core.model import SelfCalModel
+    cam = SelfCalModel.load_checkpoint(out / "model.pt").camera()
+    assert isinstance(cam, FisheyeCamera) and cam.model == "ds"
+
+
+def test_train_camera_model_ds_from_an_equidistant_bag(tmp_path, capsys):
+    """--data bag with a fisheye bag: its equidistant camera_info becomes the DS start (and the truth the DS
+    truth); a pinhole run refuses the bag in one line."""
+    from selfcal_ros.cli import main
+
+    bag = tmp_path / "ds.mcap"
+    assert main(["synth", str(bag), "--camera-model", "ds", "--frames", "5", "--width", "96", "--height", "64",
+                 "--nominal-error", "0.05"]) == 0
+    out = tmp_path / "run"
+    common = ["train", "--data", "bag", "--bags", str(bag), "--width", "64", "--height", "64", "--batch", "2",
+              "--scales", "0", "--encoder-width", "0.25", "--steps", "2", "--device", "cpu", "--no-progress",
+              "--no-augment", "--out", str(out)]
+    capsys.readouterr()
+    assert main(common) == 2
+    err = capsys.readouterr().err
+    assert "equidistant" in err and "--camera-model" in err and "Traceback" not in err
+    assert main(common + ["--camera-model", "ds"]) == 0
+    summary = json.loads((out / "train.json").read_text())
+    assert summary["steps"] == 2 and {"xi", "alpha"} <= set(summary["camera"])
     from selfcal_ros.core.model import SelfCalModel
     cam = SelfCalModel.load_checkpoint(out / "model.pt").camera()
     assert isinstance(cam, FisheyeCamera) and cam.model == "ds"

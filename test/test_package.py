@@ -163,3 +163,22 @@ def test_help_works_for_both_entry_points():
         out = subprocess.run([str(BIN / exe), "--help"], capture_output=True, text=True, timeout=120)
         assert out.returncode == 0, out.stderr
         assert "usage:" in out.stdout
+
+
+def test_every_launch_config_loads_and_the_full_ones_list_every_parameter():
+    """Each parameter file is valid for the node's table; default.yaml and fisheye.yaml name all parameters, so a
+    user editing one sees every knob (a parameter added to the table but not to them fails here)."""
+    import yaml
+
+    from selfcal_ros.params import SPECS, load_params_yaml
+
+    files = {f.name: f for f in (REPO / "launch_configs").glob("*.yaml")}
+    assert set(files) >= {"default.yaml", "kitti.yaml", "synthetic.yaml", "fisheye.yaml"}
+    for name, f in files.items():
+        load_params_yaml(str(f))
+        listed = set(yaml.safe_load(f.read_text())["recalibrator"]["ros__parameters"])
+        assert listed <= set(SPECS), (name, listed - set(SPECS))
+        if name in ("default.yaml", "fisheye.yaml"):
+            assert listed == set(SPECS), (name, set(SPECS) - listed)
+    fisheye = load_params_yaml(str(files["fisheye.yaml"]))
+    assert (fisheye["camera_model"], fisheye["net_width"], fisheye["net_height"]) == ("ds", 256, 192)

@@ -735,7 +735,8 @@ class OnlineCalibrator:
     @torch.no_grad()
     def _loss_with_tracks(self, batch: list[Triplet], camera: Camera, tracks: list[Tracks] | None = None,
                           chunk: int = 8) -> float:
-        """Mean photometric loss of `camera` on these triplets with bundle-adjusted poses (theirs, or `tracks`)."""
+        """Mean photometric loss of `camera` on these triplets with bundle-adjusted poses (theirs, or `tracks`), the
+        frozen depth warping."""
         tracks = tracks if tracks is not None else [t.cache["tracks"] for t in batch]
         total = 0.0
         for i in range(0, len(batch), chunk):
@@ -744,7 +745,10 @@ class OnlineCalibrator:
             T = torch.zeros(len(part), 2, 4, 4)
             for j, tr in enumerate(tracks[i:i + chunk]):
                 T[j, :, :3, :3] = torch.from_numpy(tr.R)
-                T[j, :, :3, 3] = torch.from_numpy(tr.t)
+                # The adjusted depths may drift in scale from the frozen depth the warp uses (the prior is weak):
+                # the translation is brought to the frozen depth's scale at the corners.
+                scale = float(np.exp(np.median(tr.log_depth0 - tr.log_depth)))
+                T[j, :, :3, 3] = torch.from_numpy(tr.t * scale)
                 T[j, :, 3, 3] = 1.0
             T = T.to(self.device)
             per = photometric_loss(frames, depth, T[:, 0], T[:, 1], self._net_tensor(camera, len(part)), ident,

@@ -60,7 +60,8 @@ def build_clips(args: argparse.Namespace, width: int, height: int) -> list:
     if args.data == "bag":
         if not args.bags:
             raise UserError("--data bag needs --bags BAG [BAG ...]")
-        return bag_clips(args.bags, width, height, max_gap_s=args.max_gap)
+        return bag_clips(args.bags, width, height, max_gap_s=args.max_gap,
+                         camera_model=getattr(args, "camera_model", None) or "pinhole")
     raise UserError(f"unknown --data {args.data!r}")
 
 

@@ -51,12 +51,15 @@ def synthetic_clips(motions: Iterable[str], seeds: Iterable[int], frames: int, w
     return clips
 
 
-def bag_clips(paths: Iterable[str | Path], width: int, height: int, max_gap_s: float = 0.5) -> list[Clip]:
+def bag_clips(paths: Iterable[str | Path], width: int, height: int, max_gap_s: float = 0.5,
+              camera_model: str = "pinhole") -> list[Clip]:
     """Every image of each bag, resized to (width, height) while reading (memory stays ~W*H*3 per frame).
 
     K comes from the bag's /camera/camera_info (None-safe: the caller may give --nominal instead); the truth
-    from /ground_truth/camera_info when the bag has it.
+    from /ground_truth/camera_info when the bag has it. camera_model ucm | eucm | ds converts an `equidistant`
+    camera_info into that model (fisheye_camera.camera_from_info); a pinhole run refuses one.
     """
+    from selfcal_ros.core.fisheye_camera import camera_from_info
     from selfcal_ros.data import bags
 
     clips: list[Clip] = []
@@ -74,8 +77,11 @@ def bag_clips(paths: Iterable[str | Path], width: int, height: int, max_gap_s: f
         info = bags.read_camera_info(path)
         truth_info = bags.read_camera_info(path, topic=bags.TRUTH_TOPIC)
         # Cameras stay at the bag's image size; clips scale them to whatever size they are asked for.
-        camera = PinholeCamera.from_camera_info(info) if info else None
-        truth = PinholeCamera.from_camera_info(truth_info) if truth_info else None
+        if camera_model == "pinhole" and (info or {}).get("distortion_model") == "equidistant":
+            raise UserError(f"bag {path} has an equidistant (fisheye) camera_info: train it with --camera-model "
+                            "ucm, eucm or ds")
+        camera = camera_from_info(info, camera_model) if info else None
+        truth = camera_from_info(truth_info, camera_model) if truth_info else None
         centers = gap_free_centers(np.asarray(stamps), max_gap_s)
         if not centers:
             raise UserError(f"bag {path}: no three consecutive images within {max_gap_s} s of each other")
