@@ -46,7 +46,7 @@ def replay(bag: Path, tmp: Path, *extra: str) -> dict:
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_turns_recalibrate_a_15_percent_wrong_nominal(tmp_path, seed):
     """Three scenes and error directions (seed 2's nominal is 15 % short). Measured with the bundle estimator:
-    fx -0.70 / -0.31 / -0.38 %, cx -1.6 / +0.7 / +0.4 px, cy -0.1 / +3.4 / -3.1 px, ~40 s each."""
+    fx -0.70 / -0.18 / -0.50 %, cx -1.5 / +0.8 / -0.0 px, cy +0.2 / +3.8 / -3.2 px, 45-65 s each."""
     r = replay(synth(tmp_path, "turns", 60, seed=seed), tmp_path, "--params", SYNTH)
     assert abs(r["initial_error"]["fx_pct"]) == pytest.approx(15.0, abs=0.01)
     e = r["error"]

@@ -133,12 +133,9 @@ def test_bag_clips_carry_nominal_and_true_k(tmp_path):
     assert np.array_equal(clip.image(2, W, H), seq.images[2])
 
 
-def test_fx_error_at_least_halves_from_a_15_percent_wrong_start(tmp_path):
-    """`selfcal train` from the bundled model with K 15 % wrong on synthetic `turns` it never saw.
-
-    Depth and pose are held at the generator's truth (rescaled to the nets' units): with the small bundled nets
-    a free pose absorbs the focal error within a CPU-minute budget (DESIGN.md: depth and pose errors dominate),
-    so this checks that the training path delivers the photometric gradient to the IntrinsicNet."""
+def _train_from_15_percent_wrong(tmp_path, *flags: str, frames: int = 12) -> tuple[float, float, float]:
+    """`selfcal train --init <bundled>` with K 15 % too long on synthetic `turns` it never saw -> (fx error
+    before, after, learned cy error px)."""
     from selfcal_ros.core.camera import PinholeCamera
     from selfcal_ros.core.model import read_checkpoint
     from selfcal_ros.data.synthetic import default_K
@@ -151,12 +148,24 @@ def test_fx_error_at_least_halves_from_a_15_percent_wrong_start(tmp_path):
     truth = PinholeCamera.from_K(default_K(w, h), w, h)
     start = PinholeCamera(w, h, truth.fx * 1.15, truth.fy * 1.15, truth.cx, truth.cy)
     out = tmp_path / "ft"
-    argv = ["train", "--init", str(bundled), "--motions", "turns", "--seeds", "2000", "--frames", "12",
-            "--batch", "2", "--steps", "25", "--gt-depth", "--gt-pose", "--lr-intrinsics", "3e-2",
-            "--nominal", f"{start.fx},{start.fy},{start.cx},{start.cy}", "--device", "cpu", "--no-progress",
-            "--out", str(out)]
+    argv = ["train", "--init", str(bundled), "--motions", "turns", "--seeds", "2000", "--frames", str(frames),
+            "--batch", "2", "--steps", "25", *flags, "--nominal", f"{start.fx},{start.fy},{start.cx},{start.cy}",
+            "--device", "cpu", "--no-progress", "--out", str(out)]
     assert main(argv) == 0
     learned = SelfCalModel.load_checkpoint(out / "model.pt").camera()
-    before = abs(start.fx - truth.fx) / truth.fx
-    after = abs(learned.fx - truth.fx) / truth.fx
-    assert after <= 0.5 * before, f"fx error {100 * before:.1f} % -> {100 * after:.1f} % (fx {learned.fx:.2f})"
+    return abs(start.fx - truth.fx) / truth.fx, abs(learned.fx - truth.fx) / truth.fx, learned.cy - truth.cy
+
+
+def test_fx_error_at_least_halves_from_a_15_percent_wrong_start(tmp_path):
+    """Self-supervised (no ground truth): the photometric training with K anchored to the bundle adjustment
+    (--bundle-every; the depth net's prediction as the prior). Measured: fx +15 % -> +2.1 % in 25 CPU steps
+    (~60 s). Without the anchor, the free pose net absorbs the focal error (15 % -> 13.5 % in 40 steps)."""
+    before, after, _ = _train_from_15_percent_wrong(tmp_path, "--bundle-every", "25", frames=30)
+    assert after <= 0.5 * before, f"fx error {100 * before:.1f} % -> {100 * after:.1f} %"
+
+
+def test_photometric_gradient_reaches_the_intrinsics_with_true_depth_and_pose(tmp_path):
+    """Depth and pose held at the generator's truth (rescaled to the nets' units), no anchor: the photometric
+    gradient alone must deliver the focal length to the IntrinsicNet (DESIGN.md: depth and pose errors dominate)."""
+    before, after, _ = _train_from_15_percent_wrong(tmp_path, "--gt-depth", "--gt-pose", "--lr-intrinsics", "3e-2")
+    assert after <= 0.5 * before, f"fx error {100 * before:.1f} % -> {100 * after:.1f} %"

@@ -41,6 +41,7 @@ class LoopConfig:
     gt_pose: bool = False         # and the true relative poses instead of the pose net (needs gt_depth)
     depth_supervision: float = 0.0  # weight of the scale-free depth loss against the true depth (synthetic only)
     intrinsics_warmup: int = 0    # K held for the first N steps: random depth would drag it anywhere
+    bundle_every: int = 0         # > 0: every N steps (and at the last) K is anchored to a bundle adjustment
     max_wall_s: float = 0.0       # > 0: stop (and save) after this much wall time, even before `steps`
     half_model: bool = False      # final model.pt in fp16
     run: dict = field(default_factory=dict)  # plain-data description of the run, stored in checkpoints
@@ -148,6 +149,8 @@ class Trainer:
                 for batch in self.loader:
                     losses, outputs = self.train_step(batch)
                     self.step += 1
+                    if cfg.bundle_every and (self.step % cfg.bundle_every == 0 or self.step == cfg.steps):
+                        self._anchor(log)
                     if self.step % self.steps_per_epoch == 0:
                         self.scheduler.step()
                     self._report(log, losses, outputs, batch, history)
@@ -163,6 +166,19 @@ class Trainer:
             log.close()
         return TrainResult(self.step, time.perf_counter() - t0, losses, self.model.camera().as_dict(),
                            model_path, history)
+
+    def _anchor(self, log: TrainLog) -> None:
+        """K anchored to the bundle adjustment (train/bundle_anchor.py); every rank computes the same result."""
+        from selfcal_ros.train.bundle_anchor import bundle_anchor
+
+        a = bundle_anchor(self.model, self.dataset)
+        if a is None:
+            log.write(f"step {self.step}: bundle anchor skipped (fewer than 2 tracked triplets)")
+            return
+        sd = ", ".join(f"{k} {v:.4f}" for k, v in a.std.items())
+        log.write(f"step {self.step}: bundle anchor over {a.triplets} triplets: fx {a.camera.fx:.2f} "
+                    f"fy {a.camera.fy:.2f} cx {a.camera.cx:.2f} cy {a.camera.cy:.2f} (1-sigma {sd}) "
+                    + ("applied" if a.applied else "not applied: too uncertain"))
 
     def _out_of_time(self, t0: float) -> bool:
         """Wall-time budget spent? Rank 0's clock decides for all, so every rank stops at the same step."""

@@ -184,12 +184,15 @@ def build(args: argparse.Namespace, ctx: DistContext):
     run = {"command": shlex.join(["selfcal", *sys.argv[1:]]) if sys.argv else "", "seed": args.seed,
            "data": args.data, "triplets": len(dataset), "world_size": ctx.world_size, "batch": args.batch,
            "flip": bool(augment and augment.flip)}
+    if args.bundle_every < 0:
+        raise UserError(f"--bundle-every must be >= 0, got {args.bundle_every}")
     cfg = LoopConfig(steps=steps, batch=args.batch, lr=args.lr, lr_intrinsics=args.lr_intrinsics,
                      lr_step_epochs=args.lr_step, seed=args.seed, num_workers=args.num_workers,
                      checkpoint_every=args.checkpoint_every, amp=args.amp, tensorboard=args.tensorboard,
                      progress=not args.no_progress, freeze=parse_freeze(args.freeze), gt_depth=args.gt_depth,
                      gt_pose=args.gt_pose,
                      depth_supervision=args.depth_supervision, intrinsics_warmup=args.intrinsics_warmup,
+                     bundle_every=args.bundle_every,
                      max_wall_s=60.0 * args.max_minutes,
                      half_model=args.half, run=run)
     return model, dataset, cfg, resume, out
