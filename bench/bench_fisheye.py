@@ -14,9 +14,10 @@
   field of view, and of converting that fit back to the native model.
 - online (--online): the OnlineCalibrator that `selfcal replay` and the node run, camera_model ds, on a synthetic
   `turns` sequence at --online-size with a 10 % wrong nominal (converted from its equidistant camera_info as the
-  node does), replay's schedule, net --online-net: with the bundled model's depth and pose, and with ground-truth
-  depth and/or pose handed to add_frame (bench/diagnose.py's ablation), and with the fisheye PnP pose start
-  switched off (the pose net's motion as the start instead): final fx error %, shape errors, accepted rounds.
+  node does), replay's schedule, net --online-net: the bundle estimator (the default) with the bundled model's
+  depth and with the true depth; the photometric estimator with the bundled model's depth and pose, with
+  ground-truth depth and/or pose handed to add_frame (bench/diagnose.py's ablation), and with the fisheye PnP pose
+  start switched off (the pose net's motion as the start instead): final fx error %, shape errors, accepted rounds.
   It also times one fine-tuning round, fisheye vs pinhole, at the same net size; measures the bundled model's
   depth AbsRel on fisheye against pinhole images (depth_absrel: why it fails); and runs `selfcal synth
   --camera-model ds` + `selfcal replay --camera-model ds` on a 320x240 bag at net 128x96 and 256x192 (replay_cli).
@@ -177,14 +178,17 @@ def online(args, out: dict) -> None:
     seq = generate("turns", frames=args.online_frames, seed=0, width=W, height=H, camera_model="ds",
                    nominal_error=0.10)
     loaded = load_model(params)
-    runs = {"bundled model (its depth, PnP-on-rays + refined pose)": (False, False, True),
-            "bundled model, pose-net start (no PnP)": (False, False, False),
-            "true depth, PnP-on-rays + refined pose": (True, False, True),
-            "true depth, pose-net start (no PnP)": (True, False, False),
-            "true depth and pose": (True, True, True)}
+    # (true depth, true pose, PnP start, estimator). The bundle estimator always starts from PnP and frees the
+    # poses, so it has no pose-net-start or true-pose rows.
+    runs = {"bundled model, bundle estimator (default)": (False, False, True, "bundle"),
+            "true depth, bundle estimator": (True, False, True, "bundle"),
+            "bundled model, photometric (PnP-on-rays + refined pose)": (False, False, True, "photometric"),
+            "bundled model, photometric, pose-net start (no PnP)": (False, False, False, "photometric"),
+            "true depth, photometric (PnP-on-rays + refined pose)": (True, False, True, "photometric"),
+            "true depth and pose, photometric": (True, True, True, "photometric")}
     res = {}
-    for name, (d, p, pnp) in runs.items():
-        res[name] = drive(params, seq, d, p, pnp, loaded)
+    for name, (d, p, pnp, estimator) in runs.items():
+        res[name] = drive({**params, "estimator": estimator}, seq, d, p, pnp, loaded)
         print(name, res[name], flush=True)
     n0 = abs(seq.camera_nominal.fx / seq.camera.fx - 1) * 100
     out["online"] = {"size": args.online_size, "net": args.online_net, "frames": args.online_frames,

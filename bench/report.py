@@ -343,6 +343,29 @@ def fisheye_section(doc: dict[str, Any]) -> list[str]:
     return out
 
 
+def error_time_section(doc: dict[str, Any], times: tuple[float, ...] = (1.0, 2.0, 3.0, 4.0, 6.0)) -> list[str]:
+    """bench_node.py's error part: the published fx error at a few stream times, per seed and nominal error."""
+    rows = []
+    for r in doc["runs"]:
+        series = r.get("series") or []
+        at = []
+        for t in times:
+            before = [x for x in series if x["t"] <= t + 1e-6]
+            at.append(_pm(before[-1]["fx_pct"]) if before else "—")
+        first = next((x["t"] for x in series if x.get("accepted")), None)
+        e = r.get("final_error") or {}
+        rows.append([r["seed"], f"{100 * r['nominal_error']:.0f}", *at, fmt(first, 3),
+                     _pm(e.get("fx_pct")), _pm(e.get("cx_px"), 1), _pm(e.get("cy_px"), 1), r.get("accepted"),
+                     fmt(r.get("wall_s"), 3)])
+    head = ["seed", "nominal %", *[f"fx % at {t:g} s" for t in times], "first accept s", "final fx %",
+            "final cx px", "final cy px", "accepted", "wall s"]
+    return (["## Calibration error against stream time (synthetic turns)", "",
+             f"From `bench/results/node.json` (made by `{doc.get('command', 'python bench/bench_node.py')}`): "
+             f"`selfcal replay`'s OnlineCalibrator over {doc.get('frames')}-frame bags at 10 Hz, "
+             "launch_configs/synthetic.yaml; the published K's fx error at each stream time.", ""]
+            + table(head, rows))
+
+
 def _load(path: Path) -> Any:
     try:
         return json.loads(path.read_text())
@@ -393,6 +416,9 @@ def render(results: Path, compare_path: Path | None = None) -> str:
             lines += [f"## {heading}", "", f"(`bench/results/{name}` unreadable: {e})"]
             continue
         lines += generic_section(other, heading, f"bench/results/{name}", command)
+    node = _load(results / "node.json")
+    if isinstance(node, dict) and _get(node, "error_vs_time", "runs"):
+        lines += [""] + error_time_section(node["error_vs_time"])
     fisheye = _load(results / "fisheye.json")
     if isinstance(fisheye, dict):
         lines += [""] + fisheye_section(fisheye)

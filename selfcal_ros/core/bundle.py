@@ -1,4 +1,4 @@
-"""Sparse three-view bundle adjustment of a shared pinhole K over keyframe triplets (numpy, Levenberg-Marquardt).
+"""Sparse three-view bundle adjustment of a shared camera over keyframe triplets (numpy, Levenberg-Marquardt).
 
 Why (measured, synthetic turns, 15 % wrong nominal, bundled model): the photometric fine-tuning with free poses
 ends 0.2-6 % off in fx depending on the seed, because the loss is shallow in fx (a focal error trades against
@@ -36,8 +36,8 @@ class Tracks:
     """One triplet's corners at the tracking resolution, and its bundle state (updated in place).
 
     p (N, 2) corners in the middle frame; q (2, N, 2) the same corners tracked into (prev, next);
-    log_depth0 (N,) log z-depth prior (the frozen depth net); R (2, 3, 3), t (2, 3) T_src_cur for (prev, next);
-    log_depth (N,) current log z-depth."""
+    log_depth0 (N,) log depth prior (the frozen depth net; z-depth, or a fisheye's range); R (2, 3, 3), t (2, 3)
+    T_src_cur for (prev, next); log_depth (N,) current log depth."""
     p: np.ndarray
     q: np.ndarray
     log_depth0: np.ndarray

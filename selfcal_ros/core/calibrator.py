@@ -709,7 +709,10 @@ class OnlineCalibrator:
                             cfg.steps_per_round, cfg.ba_prior_weight, cfg.ba_huber_px)
         self.steps += cfg.steps_per_round
         raw = fit.camera.scaled(cfg.net_width, cfg.net_height)
-        self._ba_camera = raw
+        nominal_fx = self.nominal.scaled(cfg.net_width, cfg.net_height).fx
+        # The next round warm-starts here, unless this one ran off (few or bad tracks): then from the published K.
+        plausible = abs(raw.fx / nominal_fx - 1) <= cfg.gate.max_deviation
+        self._ba_camera = raw if plausible else self.published.scaled(cfg.net_width, cfg.net_height)
         self.intrinsics.set_camera(raw)
         fx = float(fit.K[0, 0])
         unc = {"fx": fit.std["f"], "fy": fit.std["f"]} if "f" in fit.std else {
