@@ -160,14 +160,15 @@ def test_calibrator_bundle_estimator_on_rendered_turns():
 
 def fisheye_scene(truth, start, triplets: int = 10, depth_noise: float = 0.1, seed: int = 0) -> list[Tracks]:
     """Corners seen by a fisheye `truth` camera from three poses per triplet (the true poses as the start)."""
-    from selfcal_ros.core.bundle_fisheye import _project, _unit_rays
+    from selfcal_ros.core.bundle_fisheye import _project
+    from selfcal_ros.core.fisheye_pose import unit_rays
 
     rng = np.random.default_rng(seed)
     params = truth.tensor()[0].numpy()
     out = []
     for j in range(triplets):
         p = np.stack([rng.uniform(0, truth.width, 400), rng.uniform(0, truth.height, 400)], 1)
-        rays, ok = _unit_rays(truth.camera_model, params, p)
+        rays, ok = unit_rays(truth.camera_model, params, p)
         rays = np.where(ok[:, None], rays, [0.0, 0.0, 1.0])
         rng_m = rng.uniform(3.0, 30.0, len(p))
         X = rays * rng_m[:, None]

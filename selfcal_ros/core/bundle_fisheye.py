@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from selfcal_ros.core.bundle import MIN_POINTS, Tracks, pose_jacobians, tracked_corners
-from selfcal_ros.core.fisheye_pose import _plane, _rays
+from selfcal_ros.core.fisheye_pose import _plane, _rays, unit_rays
 
 _STEP = 1e-6
 
@@ -27,18 +27,9 @@ def _project(model: Any, params: np.ndarray, Y: np.ndarray) -> tuple[np.ndarray,
     return pix[0].numpy().T, ok[0, 0].numpy()
 
 
-def _unit_rays(model: Any, params: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """p (N, 2) pixels -> unit rays (N, 3), valid (N,)."""
-    pix, prm = torch.from_numpy(p.T)[None], torch.from_numpy(params)[None]
-    rays = model.unproject(pix, prm)[0].numpy().T
-    ok = model.unproject_valid(pix, prm)[0, 0].numpy() & np.isfinite(rays).all(1)
-    norm = np.linalg.norm(rays, axis=1, keepdims=True)
-    return rays / np.where(norm > 0, norm, 1.0), ok
-
-
 def _forward(model: Any, tr: Tracks, params: np.ndarray, R: np.ndarray, t: np.ndarray, log_range: np.ndarray):
     """-> r (N, 4), ok (N, 4), and per source (R X (N, 3), Y (N, 3))."""
-    rays, ok_ray = _unit_rays(model, params, tr.p)
+    rays, ok_ray = unit_rays(model, params, tr.p)
     X = rays * np.exp(log_range)[:, None]
     r, ok, parts = np.empty((len(tr), 4)), np.empty((len(tr), 4), bool), []
     for s in range(2):
@@ -93,7 +84,7 @@ def track_triplet_model(greys: tuple[np.ndarray, np.ndarray, np.ndarray], range_
     p, q, rng = got
     params = camera.tensor()[0].numpy()
     model = camera.camera_model
-    rays, ok = _unit_rays(model, params, p)
+    rays, ok = unit_rays(model, params, p)
     X = rays * rng[:, None]
     R, t = np.empty((2, 3, 3)), np.empty((2, 3))
     thr = 1.0 / max(camera.fx, 1e-6)

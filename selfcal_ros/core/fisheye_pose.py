@@ -8,6 +8,7 @@ z = 1 plane stretches a pixel of error into a large one (tan 80 deg = 5.7) and r
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import cv2
 import numpy as np
@@ -19,13 +20,19 @@ from selfcal_ros.core.pose_init import MIN_POINTS, track, tracked_with_values
 MAX_ANGLE_DEG = 60.0
 
 
+def unit_rays(model: Any, params: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """pts (N, 2) pixels, params (P,) of the CameraModel -> (unit rays (N, 3) float64, ok (N,) bool: inside the
+    model's image domain, finite)."""
+    pix, prm = torch.from_numpy(np.asarray(pts, np.float64).T)[None], torch.from_numpy(np.asarray(params))[None]
+    rays = model.unproject(pix, prm)[0].numpy().T
+    ok = model.unproject_valid(pix, prm)[0, 0].numpy() & np.isfinite(rays).all(1)
+    norm = np.linalg.norm(rays, axis=1, keepdims=True)
+    return rays / np.where(norm > 0, norm, 1.0), ok
+
+
 def _rays(cam: FisheyeCamera, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """pts (N, 2) pixels -> (unit rays (N, 3) float64, ok (N,) bool: inside the model's image domain)."""
-    m, p = cam.camera_model, cam.tensor()
-    pix = torch.from_numpy(np.asarray(pts, np.float64).T)[None]
-    rays = m.unproject(pix, p)
-    ok = m.unproject_valid(pix, p)[0, 0].numpy() & np.isfinite(rays[0].numpy()).all(0)
-    return rays[0].numpy().T, ok
+    """unit_rays of a FisheyeCamera."""
+    return unit_rays(cam.camera_model, cam.tensor()[0].numpy(), pts)
 
 
 def _plane(rays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
