@@ -26,8 +26,8 @@ import numpy as np
 from selfcal_ros.core.camera import PinholeCamera
 from selfcal_ros.core.pose_init import MIN_POINTS, pnp_inliers
 
-# (tracks, camera parameters (P,), R (2, 3, 3), t (2, 3), log depth (N,), jac) -> r (N, 4), ok (N, 4), and with jac
-# d/dlog depth (N, 4), d/d(pose) (N, 4, 12), d/d(parameters) (N, 4, P)
+# (tracks, camera parameters (P,), R (2, 3, 3), t (2, 3), log depth (N,), jac, need) -> r (N, 4), ok (N, 4), and with
+# jac d/dlog depth (N, 4), d/d(pose) (N, 4, 12), d/d(parameters) (N, 4, P) (columns outside `need` may stay zero)
 ResidualFn = Callable[..., tuple]
 
 
@@ -48,6 +48,10 @@ class Tracks:
     def __len__(self) -> int:
         return len(self.p)
 
+    def copy(self) -> Tracks:
+        """The same corners with their own copy of the state (to fit them to another camera)."""
+        return Tracks(self.p, self.q, self.log_depth0, self.R.copy(), self.t.copy(), self.log_depth.copy())
+
 
 @dataclass(frozen=True)
 class BundleResult:
@@ -61,6 +65,12 @@ class BundleResult:
     @property
     def K(self) -> np.ndarray:
         return self.camera.K
+
+    def std_relative_to_fx(self) -> dict[str, float]:
+        """The 1-sigmas per parameter name as the gate takes them: focal lengths relative, the rest px / fx."""
+        fx = float(self.camera.fx)
+        out = {n: v if n in ("fx", "fy") else v / fx for n, v in self.std.items() if n != "f"}
+        return {**out, **({"fx": self.std["f"], "fy": self.std["f"]} if "f" in self.std else {})}
 
 
 _LK = dict(winSize=(15, 15), maxLevel=3, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
@@ -139,9 +149,11 @@ def track_triplet(greys: tuple[np.ndarray, np.ndarray, np.ndarray], depth: np.nd
     return Tracks(p[inl], np.stack([qp[inl], qn[inl]]), log_z, R, t, log_z.copy())
 
 
-def _residuals(tr: Tracks, params: np.ndarray, R: np.ndarray, t: np.ndarray, log_depth: np.ndarray, jac: bool):
+def _residuals(tr: Tracks, params: np.ndarray, R: np.ndarray, t: np.ndarray, log_depth: np.ndarray, jac: bool,
+               need: tuple[int, ...] | None = None):
     """Pinhole: params (fx, fy, cx, cy) -> r (N, 4) reprojection residuals [prev u, v, next u, v], front (N, 4)
-    bool, and with jac the Jacobians d/dlogz (N, 4), d/d(pose 12) (N, 4, 12), d/d(fx, fy, cx, cy) (N, 4, 4)."""
+    bool, and with jac the Jacobians d/dlogz (N, 4), d/d(pose 12) (N, 4, 12), d/d(fx, fy, cx, cy) (N, 4, 4)
+    (all four columns whatever `need` says: analytic and cheap)."""
     fx, fy, cx, cy = (float(v) for v in params[:4])
     n = len(tr)
     z = np.exp(log_depth)
@@ -292,9 +304,10 @@ def _normal_equations(res: ResidualFn, tracks: list[Tracks], params: np.ndarray,
     """Damped normal equations reduced to the camera unknowns -> S (nk, nk), g (nk,), and per triplet what the
     back substitution needs: (A^-1 B, A^-1 g_pose, point h, point b, point-pose coupling c)."""
     nk = len(cols)
+    need = tuple(sorted({i for g in cols for i in g}))
     S, g, cache = np.zeros((nk, nk)), np.zeros(nk), []
     for tr, (R, t, lz) in zip(tracks, states):
-        r, ok, Ja, Jm, Jk_full = res(tr, params, R, t, lz, jac=True)
+        r, ok, Ja, Jm, Jk_full = res(tr, params, R, t, lz, jac=True, need=need)
         _, w = _robust(r, ok, delta)
         G = np.concatenate([Jm, _k_jacobian(Jk_full, params, cols)], 2)       # (N, 4, 12 + nk)
         # Each corner's log depth (its 4 residuals and its prior) is eliminated first: scalar blocks h.

@@ -46,7 +46,8 @@ def _forward(model: Any, tr: Tracks, params: np.ndarray, R: np.ndarray, t: np.nd
 def model_residuals(model: Any):
     """The bundle's ResidualFn for a fisheye CameraModel (see bundle.ResidualFn)."""
 
-    def residuals(tr: Tracks, params: np.ndarray, R: np.ndarray, t: np.ndarray, log_range: np.ndarray, jac: bool):
+    def residuals(tr: Tracks, params: np.ndarray, R: np.ndarray, t: np.ndarray, log_range: np.ndarray, jac: bool,
+                  need: tuple[int, ...] | None = None):
         r, ok, parts = _forward(model, tr, params, R, t, log_range)
         if not jac:
             return r, ok, None, None, None
@@ -60,7 +61,7 @@ def model_residuals(model: Any):
                 Yj[:, j] += h
                 P[:, :, j] = (_project(model, params, Yj)[0] - pix) / h[:, None]
             pose_jacobians(P, RX, Ja[:, 2 * s:2 * s + 2], Jm[:, 2 * s:2 * s + 2, 6 * s:6 * s + 6])
-        for i in range(len(params)):
+        for i in range(len(params)) if need is None else need:    # a held parameter costs no projection
             step = _STEP * max(abs(float(params[i])), 1.0)
             bumped = params.copy()
             bumped[i] += step

@@ -410,7 +410,8 @@ class OnlineCalibrator:
     # -- per-triplet caches (computed once) -------------------------------------------------------------------
     @torch.no_grad()
     def _fill_caches(self, triplets: list[Triplet]) -> None:
-        """Frozen target depth and frozen pose-encoder features of both pairs, once per triplet."""
+        """Frozen target depth, identity loss and known relative poses, once per triplet (pose-encoder features:
+        _pose_features, only where the pose net is used)."""
         todo = [t for t in triplets if t.depth is None]
         if not todo:
             return
@@ -422,7 +423,19 @@ class OnlineCalibrator:
         for i, t in enumerate(todo):
             t.depth = known[i] if known[i] is not None else depth[i]
             t.cache["identity"] = ident[i]
+        for t in todo:
+            poses = [f.pose for f in t.frames]
+            if all(p is not None for p in poses):
+                # T_src_cur = inv(T_world_src) @ T_world_cur
+                t.cache["T"] = tuple(torch.from_numpy(np.linalg.inv(poses[j]) @ poses[1]).float().to(self.device)
+                                     for j in (0, 2))
 
+    @torch.no_grad()
+    def _pose_features(self, triplets: list[Triplet]) -> None:
+        """Frozen pose-encoder features of both pairs, once per triplet (the bundle estimator never needs them)."""
+        todo = [t for t in triplets if "feat" not in t.cache]
+        if not todo:
+            return
         # Pose encoder on the temporally ordered pairs (prev, cur) and (cur, next); the decoder reads the last map.
         pairs = torch.cat([torch.stack([torch.cat([t.frames[0].image, t.frames[1].image]) for t in todo]),
                            torch.stack([torch.cat([t.frames[1].image, t.frames[2].image]) for t in todo])])
@@ -430,14 +443,10 @@ class OnlineCalibrator:
         n = len(todo)
         for i, t in enumerate(todo):
             t.cache["feat"] = (feats[i], feats[n + i])
-            poses = [f.pose for f in t.frames]
-            if all(p is not None for p in poses):
-                # T_src_cur = inv(T_world_src) @ T_world_cur
-                t.cache["T"] = tuple(torch.from_numpy(np.linalg.inv(poses[j]) @ poses[1]).float().to(self.device)
-                                     for j in (0, 2))
 
     def _net_motion(self, batch: list[Triplet]) -> tuple[torch.Tensor, torch.Tensor]:
         """-> axis-angle (2B, 3) and translation (2B, 3) from the pose decoder: rows [:B] (prev, cur), [B:] (cur, next)."""
+        self._pose_features(batch)
         f0 = torch.stack([t.cache["feat"][0] for t in batch])
         f1 = torch.stack([t.cache["feat"][1] for t in batch])
         aa, tr = self.decoder([torch.cat([f0, f1])])
@@ -714,12 +723,9 @@ class OnlineCalibrator:
         plausible = abs(raw.fx / nominal_fx - 1) <= cfg.gate.max_deviation
         self._ba_camera = raw if plausible else self.published.scaled(cfg.net_width, cfg.net_height)
         self.intrinsics.set_camera(raw)
-        fx = float(fit.K[0, 0])
-        unc = {"fx": fit.std["f"], "fy": fit.std["f"]} if "f" in fit.std else {
-            n: fit.std[n] for n in ("fx", "fy") if n in fit.std}
-        unc.update({n: fit.std[n] / fx for n in ("cx", "cy") if n in fit.std})
         loss = self._loss_with_tracks(used, raw)
-        return raw, loss, {"yaw": float(fit.rotation_deg[1]), "pitch": float(fit.rotation_deg[0])}, unc
+        rates = {"yaw": float(fit.rotation_deg[1]), "pitch": float(fit.rotation_deg[0])}
+        return raw, loss, rates, fit.std_relative_to_fx()
 
     def _held_out_bundle_loss(self, camera: Camera, held: list[Triplet]) -> float | None:
         """The A/B loss with the bundle estimator: each held-out triplet's poses and corner depths are fitted to
@@ -728,8 +734,7 @@ class OnlineCalibrator:
         if not used:
             return None
         h, w = used[0].frames[1].grey.shape
-        fitted = [Tracks(tr.p, tr.q, tr.log_depth0, tr.R.copy(), tr.t.copy(), tr.log_depth.copy())
-                  for tr in (t.cache["tracks"] for t in used)]
+        fitted = [t.cache["tracks"].copy() for t in used]
         cfg = self.config
         bundle_adjust(fitted, camera.scaled(w, h), (), cfg.aspect_tie, cfg.ab_pose_steps, cfg.ba_prior_weight,
                       cfg.ba_huber_px)

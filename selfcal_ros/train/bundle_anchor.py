@@ -54,7 +54,8 @@ def bundle_anchor(model: Any, dataset: TripletDataset, max_triplets: int = 48, i
     if len(tracks) < 2:
         return None
     fit = bundle_adjust(tracks, camera, PARAM_NAMES, bool(model.config.aspect_tie), iterations)
-    focal_std = fit.std.get("f", max(fit.std.get("fx", np.inf), fit.std.get("fy", np.inf)))
+    rel = fit.std_relative_to_fx()
+    focal_std = max(rel.get("fx", np.inf), rel.get("fy", np.inf))
     applied = bool(focal_std <= max_std)
     if applied:
         model.intrinsics.set_camera(fit.camera)
