@@ -110,8 +110,9 @@ def drive(params: dict, seq, gt_depth: bool, gt_pose: bool, pnp: bool = True, lo
     pnp=False: no PnP start for the per-triplet poses (the pose net's motion instead)."""
     from unittest import mock
 
-    from selfcal_ros.core.calibrator import OnlineCalibrator, calibrator_from_params
+    from selfcal_ros.core.calibrator import OnlineCalibrator
     from selfcal_ros.core.fisheye_camera import camera_from_info
+    from selfcal_ros.loading import calibrator_from_params
 
     torch.manual_seed(int(params.get("seed", 0)))
     model = params["camera_model"]
@@ -167,9 +168,10 @@ def depth_quality(loaded, W: int, H: int, NW: int, NH: int, frames: int = 6) -> 
 
 def online(args, out: dict) -> None:
     """The `online` section: ablation of the fisheye replay path, and the round time fisheye vs pinhole."""
-    from selfcal_ros.core.calibrator import CalibratorConfig, OnlineCalibrator, load_model
+    from selfcal_ros.core.calibrator import CalibratorConfig, OnlineCalibrator
     from selfcal_ros.core.camera import PinholeCamera
     from selfcal_ros.data.synthetic import generate
+    from selfcal_ros.loading import load_model
     from selfcal_ros.params import defaults
 
     W, H = (int(x) for x in args.online_size.split("x"))

@@ -169,9 +169,9 @@ def bench_latency(model: str, rates: list[float], seconds: float) -> dict:
 
 def bench_rss(model: str, frames: int) -> dict:
     """RSS after every round of a long replay (a bounded buffer should keep it flat)."""
-    from selfcal_ros.core.calibrator import calibrator_from_params
     from selfcal_ros.core.camera import PinholeCamera
     from selfcal_ros.data.bags import read_camera_info, read_frames
+    from selfcal_ros.loading import calibrator_from_params
 
     with tempfile.TemporaryDirectory() as tmp:
         bag = synth_bag(Path(tmp), "mixed", frames, 3, 0.1)

@@ -25,8 +25,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from selfcal_ros.core.model import ModelConfig, SelfCalModel  # noqa: E402
+from selfcal_ros.data.datasets import TripletDataset  # noqa: E402
 from selfcal_ros.train.ddp import init_distributed  # noqa: E402
-from selfcal_ros.train.datasets import TripletDataset  # noqa: E402
 from selfcal_ros.train.loop import LoopConfig, Trainer  # noqa: E402
 from selfcal_ros.train.sources import synthetic_clips  # noqa: E402
 

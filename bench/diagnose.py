@@ -223,9 +223,8 @@ def drive(params: dict[str, Any], nominal: Any, seq: Any, gt_depth: bool, gt_pos
     """Replay's schedule over `seq`, with ground-truth depth and/or pose handed to the calibrator when asked."""
     import torch
 
-    from selfcal_ros.core.calibrator import calibrator_from_params
-
     from selfcal_ros.errors import UserError
+    from selfcal_ros.loading import calibrator_from_params
 
     torch.manual_seed(int(params.get("seed", 0)))
     model_note = Path(params.get("model_path") or "bundled default model").name

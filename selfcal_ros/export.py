@@ -6,12 +6,14 @@ Exported graphs (batch dimension dynamic, resolution fixed at the model's):
   pose.onnx:  "pair"  (B, 6, H, W) = [earlier, later] RGB -> "T" (B, 4, 4) mapping points of the earlier frame's
               camera into the later one's (T_later_earlier); invert it for the other direction.
 The model's size and depth range go into the ONNX metadata, so a runner needs nothing else.
+`OnnxDepth` itself lives in selfcal_ros/core/onnx_depth.py (re-exported here).
 """
 from __future__ import annotations
 
 import copy
 import json
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -19,9 +21,13 @@ import torch
 import torch.nn as nn
 
 from selfcal_ros.core.model import SelfCalModel
+from selfcal_ros.core.onnx_depth import OnnxDepth
+from selfcal_ros.core.onnx_depth import session as _session
 from selfcal_ros.errors import UserError
 
 OPSET = 17
+
+__all__ = ["OPSET", "OnnxDepth", "check_parity", "export_onnx"]
 
 
 class _DepthGraph(nn.Module):
@@ -78,53 +84,14 @@ def export_onnx(model: SelfCalModel, out_dir: str | Path, pose: bool = True) -> 
     return paths
 
 
-def _session(path: str | Path, threads: int | None = None):
-    import onnxruntime as ort
-
-    path = Path(path)
-    if not path.is_file():
-        raise UserError(f"ONNX model not found: {path}")
-    opts = ort.SessionOptions()
-    if threads:
-        opts.intra_op_num_threads = threads
-    try:
-        return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
-    except Exception as e:  # noqa: BLE001 - onnxruntime raises its own types for bad files
-        raise UserError(f"{path} is not a loadable ONNX model ({type(e).__name__})") from None
-
-
-class OnnxDepth:
-    """The exported depth net through onnxruntime: `runner(img (B, 3, H, W) float [0, 1]) -> depth (B, 1, H, W)`.
-
-    Accepts numpy or torch and returns the same kind (torch on the input's device). H, W must be the exported size
-    (`.width`, `.height`); the calibrator freezes depth, so this is all it needs from the depth net.
-    """
-
-    def __init__(self, path: str | Path, threads: int | None = None):
-        self.session = _session(path, threads)
-        meta = self.session.get_modelmeta().custom_metadata_map
-        self.width = int(meta.get("width", 0)) or None
-        self.height = int(meta.get("height", 0)) or None
-        self.path = Path(path)
-
-    def __call__(self, img: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:
-        is_torch = isinstance(img, torch.Tensor)
-        x = img.detach().cpu().float().numpy() if is_torch else np.asarray(img, dtype=np.float32)
-        if x.ndim != 4 or x.shape[1] != 3:
-            raise ValueError(f"image must be (B, 3, H, W), got {x.shape}")
-        if self.width and (x.shape[2], x.shape[3]) != (self.height, self.width):
-            raise ValueError(f"image must be {self.height}x{self.width} for {self.path.name}, got "
-                             f"{x.shape[2]}x{x.shape[3]}")
-        depth = self.session.run(["depth"], {"image": np.ascontiguousarray(x)})[0]
-        return torch.from_numpy(depth).to(img.device) if is_torch else depth
-
-
 def check_parity(model: SelfCalModel, paths: dict[str, Path], batch: int = 2, seed: int = 0,
-                 images: torch.Tensor | None = None) -> dict[str, float]:
+                 images: torch.Tensor | None = None,
+                 providers: Sequence[str] | None = ("CPUExecutionProvider",)) -> dict[str, float]:
     """Run torch and onnxruntime on the same inputs -> max abs / max relative differences of depth (and pose).
 
     images: optional (B, 3, H, W) real frames (random ones hide nothing about the graph, but real ones give
-    representative depth values)."""
+    representative depth values). providers: onnxruntime's, CPU by default (the check is of the exported graph,
+    against torch on CPU; None = OnnxDepth's auto choice, CUDA when offered)."""
     model = copy.deepcopy(model).cpu().float().eval()
     cfg = model.config
     g = torch.Generator().manual_seed(seed)
@@ -132,13 +99,13 @@ def check_parity(model: SelfCalModel, paths: dict[str, Path], batch: int = 2, se
     out: dict[str, float] = {}
     with torch.no_grad():
         ref = model.predict_depth(x).numpy()
-    got = OnnxDepth(paths["depth"])(x.numpy())
+    got = OnnxDepth(paths["depth"], providers=providers)(x.numpy())
     out["depth_max_abs"] = float(np.abs(got - ref).max())
     out["depth_max_rel"] = float((np.abs(got - ref) / np.abs(ref)).max())
     if "pose" in paths:
         pair = torch.cat([x, torch.roll(x, 1, dims=0)], dim=1)
         with torch.no_grad():
             ref_t = model.pose_net(pair).numpy()
-        got_t = _session(paths["pose"]).run(["T"], {"pair": pair.numpy()})[0]
+        got_t = _session(paths["pose"], providers=providers).run(["T"], {"pair": pair.numpy()})[0]
         out["pose_max_abs"] = float(np.abs(got_t - ref_t).max())
     return out

@@ -211,8 +211,8 @@ class RecalibratorNode(Node):
     def _load_model(self) -> None:
         """Load the checkpoint at start-up. Without a usable one the node still serves the persisted / nominal
         K downstream (ERROR on /diagnostics), so a bad model file never leaves perception without a calibration."""
-        from selfcal_ros.core.calibrator import load_model
-        from selfcal_ros.train import default_model_path
+        from selfcal_ros.assets_path import default_model_path
+        from selfcal_ros.loading import load_model
 
         self.loaded = None
         try:
@@ -422,7 +422,7 @@ class RecalibratorNode(Node):
             self._spawn(name)
 
     def _ensure_calibrator(self) -> bool:
-        from selfcal_ros.core.calibrator import calibrator_from_params
+        from selfcal_ros.loading import calibrator_from_params
 
         with self._lock:
             if self.calibrator is not None:

@@ -37,8 +37,10 @@ PARAMS: tuple[ParamSpec, ...] = (
               "$HOME/.ros/selfcal_ros/<camera_name>.yaml"),
     ParamSpec("estimator", "auto", "How a round estimates K: bundle (sparse bundle adjustment of corners tracked "
               "through each triplet, free poses and corner depths, the learned depth as prior), photometric (the "
-              "IntrinsicNet fine-tuned on the photometric loss); auto = bundle",
-              choices=("auto", "bundle", "photometric"), read_only=True),
+              "IntrinsicNet fine-tuned on the photometric loss), window (pinhole, opt-in: corner tracks kept across "
+              "the keyframe window, a GTSAM bundle adjustment with one shared calibration, a geometric A/B gate); "
+              "auto = bundle",
+              choices=("auto", "bundle", "photometric", "window"), read_only=True),
     ParamSpec("ba_shape", False, "Bundle estimator, fisheye: also learn the shape parameters (alpha, beta, xi); "
               "off = they keep the published values (fx and the shape trade, see the README)"),
     ParamSpec("track_max_width", 1280, "Bundle estimator: corners are tracked at the image size, downscaled to at "

@@ -60,8 +60,8 @@ def replay(bag: str | Path, params: dict[str, Any], log: Callable[[str], None] |
     """Run the calibrator over `bag` with node parameters `params` -> report dict (DESIGN.md §3 schema)."""
     import torch
 
-    from selfcal_ros.core.calibrator import calibrator_from_params
     from selfcal_ros.data.bags import INFO_TOPIC, TRUTH_TOPIC, read_camera_info, read_frames
+    from selfcal_ros.loading import calibrator_from_params
 
     t_start = time.perf_counter()
     torch.manual_seed(int(params.get("seed", 0)))

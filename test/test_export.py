@@ -57,3 +57,17 @@ def test_export_cli_bad_checkpoint_is_one_clear_line(tmp_path):
     bad.write_bytes(b"not a checkpoint")
     r = run_cli("export", str(bad), "--out", str(tmp_path / "o"))
     assert r.returncode == 2 and "not a selfcal_ros checkpoint" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_onnx_depth_uses_cuda_when_onnxruntime_offers_it_else_cpu(exported, monkeypatch):
+    import onnxruntime as ort
+
+    from selfcal_ros.core.onnx_depth import CPU, CUDA, default_providers
+
+    _, paths = exported
+    monkeypatch.setattr(ort, "get_available_providers", lambda: [CPU])
+    assert default_providers() == [CPU]
+    assert OnnxDepth(paths["depth"]).providers == [CPU]
+    monkeypatch.setattr(ort, "get_available_providers", lambda: ["TensorrtExecutionProvider", CUDA, CPU])
+    assert default_providers() == [CUDA, CPU]
+    assert OnnxDepth(paths["depth"], providers=[CPU]).providers == [CPU]  # an explicit choice wins

@@ -66,7 +66,7 @@ def test_gate_observes_bounds_and_stabilises_shape_parameters_by_their_pixels():
 # -- the online calibrator with true depth and pose ------------------------------------------------------------------
 def _drive(params: dict, seq, nominal, loaded) -> tuple:
     """Replay's schedule over `seq` through calibrator_from_params, true depth (range) and pose given."""
-    from selfcal_ros.core.calibrator import calibrator_from_params
+    from selfcal_ros.loading import calibrator_from_params
 
     torch.manual_seed(0)
     cal = calibrator_from_params(params, nominal, loaded=loaded)
@@ -83,8 +83,8 @@ def _drive(params: dict, seq, nominal, loaded) -> tuple:
 @pytest.fixture(scope="module")
 def random_nets():
     """Random-weight nets: with true depth and pose their outputs are replaced, so they only carry the API."""
-    from selfcal_ros.core.calibrator import LoadedModel
     from selfcal_ros.core.model import ModelConfig, SelfCalModel
+    from selfcal_ros.loading import LoadedModel
 
     torch.manual_seed(0)
     model = SelfCalModel(ModelConfig(width=64, height=64, encoder_width=0.25, scales=(0,)))
@@ -116,8 +116,8 @@ def test_fisheye_calibrator_with_true_depth_and_pose_recovers_fx_from_a_10_perce
 
 
 def test_fisheye_calibrator_refuses_a_pinhole_nominal(random_nets):
-    from selfcal_ros.core.calibrator import calibrator_from_params
     from selfcal_ros.errors import UserError
+    from selfcal_ros.loading import calibrator_from_params
     from selfcal_ros.params import defaults
 
     with pytest.raises(UserError, match="ds"):

@@ -103,7 +103,7 @@ def test_flip_is_off_while_cx_is_learned_and_on_when_k_is_fixed(tmp_path):
 
 
 def test_kitti_split_triplets_and_calibrated_k(tmp_path, kitti_drive):
-    from selfcal_ros.train.datasets import TripletDataset
+    from selfcal_ros.data.datasets import TripletDataset
     from selfcal_ros.train.kitti_source import kitti_clips
 
     root = kitti_drive.parents[1]

@@ -36,6 +36,19 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="suspension pitch and roll rate in deg/frame for turns; 0 = yaw only (default 0.3)")
     p.add_argument("--nominal-error", type=float, default=0.0, metavar="E",
                    help="/camera/camera_info K off by this fraction per parameter, seeded direction (default 0)")
+    # Realism (issue 15): each seeded, 0 = off, so default outputs stay byte for byte what they were.
+    p.add_argument("--movers", type=int, default=0, metavar="N",
+                   help="N cars (4.5 x 1.8 x 1.5 m) driving along the street at 5-12 m/s, alternately with the "
+                   "camera (right lane) and oncoming (left lane): a rigid-scene violation, in the GT depth too "
+                   "(default 0)")
+    p.add_argument("--noise", type=float, default=0.0, metavar="SIGMA",
+                   help="Gaussian sensor noise, std in grey levels per pixel and channel (default 0)")
+    p.add_argument("--exposure", type=float, default=0.0, metavar="AMP",
+                   help="per-frame global gain drifting smoothly within 1 +- AMP, with occasional steps; "
+                   "AMP in [0, 1) (default 0)")
+    p.add_argument("--blur", type=float, default=0.0, metavar="PX",
+                   help="motion blur: a PX pixels long line kernel along the rotational image motion, "
+                   "horizontal without rotation (default 0)")
     p.add_argument("--format", choices=("bag", "kitti"), default="bag", help="output format (default bag)")
     p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap", help="bag storage (default mcap)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output bag")
@@ -66,7 +79,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         r = SyntheticRenderer(args.motion, args.frames, args.seed, width, height, args.fx, args.fy,
                               args.cx, args.cy, args.pitch_roll, args.nominal_error, args.camera_model,
-                              args.alpha, args.beta, args.xi, args.fov)
+                              args.alpha, args.beta, args.xi, args.fov, args.movers, args.noise, args.exposure,
+                              args.blur)
     except ValueError as e:
         raise UserError(str(e)) from None
     bar = tqdm(total=len(r), desc="synth", unit="frame", leave=False, disable=None)   # bar on a terminal only
@@ -93,5 +107,11 @@ def run(args: argparse.Namespace) -> int:
     K = r.K
     shape = "".join(f" {k}={v:.4f}" for k, v in list(r.camera.as_dict().items())[4:]) if fisheye else ""
     print(f"wrote {out}: {len(r)} frames {r.width}x{r.height}, motion {r.motion}, camera {r.camera_model}, "
-          f"true fx={K[0, 0]:.4f} fy={K[1, 1]:.4f} cx={K[0, 2]:.4f} cy={K[1, 2]:.4f}{shape}")
+          f"true fx={K[0, 0]:.4f} fy={K[1, 1]:.4f} cx={K[0, 2]:.4f} cy={K[1, 2]:.4f}{shape}{_realism(args)}")
     return 0
+
+
+def _realism(args: argparse.Namespace) -> str:
+    """The realism options given, for the summary line ("" when none)."""
+    on = [f"{k} {getattr(args, k):g}" for k in ("movers", "noise", "exposure", "blur") if getattr(args, k)]
+    return f", {', '.join(on)}" if on else ""

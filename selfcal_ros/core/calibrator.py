@@ -30,7 +30,8 @@ from selfcal_ros.core.bundle import Tracks, bundle_adjust, track_triplet
 from selfcal_ros.core.camera import CameraModel, PinholeCamera, get_camera_model
 from selfcal_ros.core.fisheye_camera import FisheyeCamera, lens_mask_from_max
 from selfcal_ros.core.fisheye_pose import pnp_pose_model, rotation_rates_model
-from selfcal_ros.core.gate import PARAM_NAMES, ConfidenceGate, GateConfig, GateDecision, observability
+from selfcal_ros.core.calib.window_estimator import WindowEstimator
+from selfcal_ros.core.gate import PARAM_NAMES, ConfidenceGate, GateConfig, GateDecision, HoldReason, observability
 from selfcal_ros.core.geometry import pixel_grid, pose_from_axisangle_translation, warp, warp_model
 from selfcal_ros.core.keyframes import (Keyframe, KeyframeSelector, Triplet, TripletBuffer, frame_problem,
                                         rotation_rates)
@@ -54,10 +55,13 @@ class CalibratorConfig:
     # and then crawl back along that flat valley (measured, true depth and pose, DS 256x192: fx 3.3 % off after
     # 132 steps at 1x, 0.8 % at 0.1x). The shape is a property of the lens design, the nominal's is usually close.
     lr_shape_scale: float = 0.1
-    # bundle: sparse bundle adjustment of tracked corners; photometric: the IntrinsicNet on the photometric loss;
-    # auto: bundle. Why: measured on synthetic turns, 15 % wrong nominal, bundled model, 8 seeds: fx within
-    # 0.04-0.9 % (photometric: 0.2-6 %); see core/bundle.py.
+    # bundle: three-view bundle adjustment per triplet (core/bundle.py); window: GTSAM bundle adjustment of tracks
+    # kept across the keyframe window (core/calib/, pinhole only; opt-in until it holds up on real video, see
+    # bench/NOTES.md "Session 4"); photometric: the IntrinsicNet on the photometric loss; auto: bundle.
     estimator: str = "auto"
+    window_keyframes: int = 64          # window estimator: keyframes in the sliding window
+    min_window_rotation_deg: float = 5.0   # window estimator: rotation range about an axis before it observes K
+    max_sigma_px: float = 4.0           # window estimator: largest (inflated) 1-sigma, image px, of a cx / cy that may change
     # Bundle estimator, fisheye: also learn the shape parameters (else they keep the published values). Why off:
     # fx and the shape trade (DS: axial focal fx / (1 + xi)); measured, DS 640x480, 38 triplets, 10 % nominal:
     # 1-sigma of fx 2.4 % with the shape free (fx +3.6 %, true depth) against 0.34 % held (fx -0.4 %, learned depth).
@@ -213,8 +217,12 @@ class OnlineCalibrator:
             self._check_camera(cam)
         self.nominal = nominal
         self.estimator = "bundle" if cfg.estimator == "auto" else cfg.estimator
-        if self.estimator not in ("bundle", "photometric"):
-            raise UserError(f"estimator must be auto, bundle or photometric, got {cfg.estimator!r}")
+        if self.estimator not in ("window", "bundle", "photometric"):
+            raise UserError(f"estimator must be auto, window, bundle or photometric, got {cfg.estimator!r}")
+        if self.estimator == "window" and self.fisheye:
+            raise UserError("estimator window is pinhole-only for now; use auto or bundle for a fisheye camera_model")
+        self.window = WindowEstimator(cfg.window_keyframes, cfg.holdout_every, cfg.min_window_rotation_deg,
+                                      cfg.gate.max_uncertainty, cfg.max_sigma_px, cfg.aspect_tie)
         self.image_size: tuple[int, int] | None = None  # (width, height) of the incoming images
         self.published = start or nominal
         self._lock = threading.RLock()          # buffer and published K (held briefly)
@@ -261,6 +269,9 @@ class OnlineCalibrator:
         self.held_axes = (narrow_axes(start, cfg.min_principal_point_fov_deg)
                           if self.estimator == "photometric" and not self.fisheye else ())
         self._ba_camera = start.scaled(cfg.net_width, cfg.net_height)   # float64 warm start of the bundle rounds
+        if self.window.bundle is not None:      # the window keeps its tracks, and restarts K from here
+            b = self.window.bundle.camera
+            self.window.bundle.camera = start.scaled(b.width, b.height)
         if self.held_axes:
             self.intrinsics.set_frozen(self.held_axes)
         shape = [self.intrinsics.raw[n] for n in self.intrinsics.names[len(PARAM_NAMES):]]
@@ -343,8 +354,7 @@ class OnlineCalibrator:
                 if self.image_size is not None:
                     self._events.append(f"image size changed {self.image_size[0]}x{self.image_size[1]} -> {w}x{h}: "
                                         "K rescaled, buffer reset")
-                    self.buffer.clear()
-                    self.selector.reset()
+                    self._clear_buffer()
                 self._lit = None
                 self.image_size = (w, h)
                 self.published = self._at_image_size(self.published)
@@ -352,8 +362,7 @@ class OnlineCalibrator:
             if self._last_stamp is not None and stamp < self._last_stamp:
                 self._events.append(f"timestamp went backwards ({self._last_stamp:.3f} -> {stamp:.3f} s): "
                                     "buffer reset")
-                self.buffer.clear()
-                self.selector.reset()
+                self._clear_buffer()
             elif self._last_stamp is not None and stamp == self._last_stamp:
                 return False  # a repeated message
             self._last_stamp = stamp
@@ -368,7 +377,7 @@ class OnlineCalibrator:
             if not keep:
                 return False
             kf = Keyframe(self._kf_index, stamp, tensor.to(self.device),
-                          grey=self._track_grey(image) if self.estimator == "bundle" else None)
+                          grey=self._track_grey(image) if self.estimator in ("bundle", "window") else None)
             self._kf_index += 1
             prev = self._last_kf_grey
             self._last_kf_grey = grey
@@ -389,9 +398,17 @@ class OnlineCalibrator:
             if T_world_cam is not None:
                 kf.pose = np.asarray(T_world_cam, dtype=np.float64)
             self.buffer.push(kf)
+            if self.estimator == "window":
+                self.window.push(kf)
             self.keyframes += 1
             self.keyframes_since_round += 1
             return True
+
+    def _clear_buffer(self) -> None:
+        """Forget the buffered keyframes (a size change, a time jump): triplets, selector and window tracks."""
+        self.buffer.clear()
+        self.selector.reset()
+        self.window.reset()
 
     def _track_grey(self, image: np.ndarray) -> np.ndarray:
         """(H, W, 3) RGB -> grey at the tracking size: the image size, downscaled to at most track_max_width."""
@@ -638,9 +655,11 @@ class OnlineCalibrator:
             # A target whose depth itself is not finite (a failing depth backend) would diverge every round.
             self.buffer.discard([t for t in batch if not bool(torch.isfinite(t.depth).all())])
         return self._hold(f"hold: diverged (non-finite loss or gradient at step {step + 1} of the round); learning "
-                          f"state rolled back, {_fmt_cam(self.published)} kept", stamp, event=True)
+                          f"state rolled back, {_fmt_cam(self.published)} kept", stamp, event=True,
+                          code=HoldReason.DIVERGED)
 
-    def _hold(self, reason: str, stamp: float, event: bool = False) -> Estimate:
+    def _hold(self, reason: str, stamp: float, event: bool = False, code: HoldReason = HoldReason.NO_EVIDENCE
+              ) -> Estimate:
         """A round that produced no estimate: the published K stays, with the reason."""
         with self._lock:
             self.rounds += 1
@@ -648,7 +667,7 @@ class OnlineCalibrator:
             if event:
                 self._events.append(reason)
             none = {n: False for n in self.param_names}
-            decision = GateDecision(False, reason, 0.0, published, published, none)
+            decision = GateDecision(False, reason, 0.0, published, published, none, code=code)
             return Estimate(self.rounds, stamp, published, published, float("nan"), None, None, {}, none,
                             decision, published)
 
@@ -666,6 +685,8 @@ class OnlineCalibrator:
             held = self.buffer.held_out(cfg.holdout_triplets)
             stamp = self.buffer.triplets[-1].frames[2].stamp
             self.keyframes_since_round = 0
+        if self.estimator == "window":
+            return self._window_round(stamp)
         self._fill_caches(train + held)
         if self.estimator == "bundle":
             fit = self._bundle_round(train)
@@ -678,6 +699,36 @@ class OnlineCalibrator:
                 return fit
         raw, loss, rates, uncertainty = fit
         return self._gate_round(raw, loss, rates, uncertainty, train, held, stamp)
+
+    def _window_round(self, stamp: float) -> Estimate:
+        """Track the new keyframes, solve the GTSAM window, gate on its evidence (geometric A/B on held-out
+        keyframes, per-parameter observability from the window's rotation and marginal sigma)."""
+        cfg = self.config
+        with self._lock:
+            published, size = self.published, self.image_size
+        depth_fn = self._depth_fn if self._depth_fn is not None else self.model.predict_depth
+        free = tuple(n for n in PARAM_NAMES if n not in self.held_axes)
+        ev = self.window.run_round(published, depth_fn, free)
+        self.steps += cfg.steps_per_round
+        if isinstance(ev, str):
+            return self._hold(f"hold: {ev}; {_fmt_cam(published)} kept", stamp)
+        # A solve that ran off (implausible focal) is no warm start for the next round.
+        if abs(ev.candidate.fx / self.nominal.scaled(*size).fx - 1) > cfg.gate.max_deviation:
+            self.window.bundle.camera = published.scaled(self.window.bundle.camera.width,
+                                                         self.window.bundle.camera.height)
+        self.intrinsics.set_camera(ev.candidate.scaled(cfg.net_width, cfg.net_height))
+        rates = {"yaw": ev.excitation["yaw_rate"], "pitch": ev.excitation["pitch_rate"]}
+        decision = self.gate.decide(ev.candidate, published, rates, self.window.held_out_cost,
+                                    observed=ev.observed, sigma_px=ev.sigma_px, why=ev.why)
+        excitation = {**ev.excitation, **{f"sigma_{n}_px": v for n, v in ev.sigma_px.items()},
+                      "ms_per_keyframe": ev.ms_per_keyframe, "landmarks": float(ev.result.landmarks)}
+        with self._lock:
+            if decision.accepted and self.image_size == size:
+                self.published = decision.camera
+            self.rounds += 1
+            return Estimate(self.rounds, stamp, ev.candidate, ev.candidate, ev.result.rms_px,
+                            decision.loss_published, decision.loss_candidate, excitation, ev.observed, decision,
+                            self.published)
 
     def _tracked(self, triplets: list[Triplet]) -> list[Triplet]:
         """The triplets with bundle tracks, tracking each once at first use (PnP start at the current estimate)."""
@@ -866,55 +917,3 @@ def _rotvec(T: torch.Tensor) -> torch.Tensor:
     from selfcal_ros.core.geometry import matrix_to_axis_angle
 
     return matrix_to_axis_angle(T[None, :3, :3])[0]
-
-
-def resolve_device(name: str) -> torch.device:
-    """"auto" -> cuda when available, else cpu; "cuda" without a GPU is a UserError."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise UserError("device 'cuda' requested but torch sees no CUDA device (use device:=auto or cpu)")
-    return torch.device(name)
-
-
-@dataclass
-class LoadedModel:
-    model: torch.nn.Module
-    device: torch.device
-    depth_fn: DepthFn | None
-    path: str
-
-
-def load_model(params: dict[str, Any]) -> LoadedModel:
-    """The checkpoint named by params["model_path"] (empty: the bundled default) on params["device"], and the
-    onnxruntime depth runner when depth_backend is onnx. UserError when missing or invalid."""
-    from pathlib import Path
-
-    from selfcal_ros.core.model import SelfCalModel
-
-    path = params.get("model_path") or ""
-    if not path:
-        from selfcal_ros.train import default_model_path
-
-        path = str(default_model_path())
-        if not Path(path).is_file():
-            raise UserError(f"the bundled default model is missing ({path}); pass model_path")
-    device = resolve_device(params.get("device", "auto"))
-    if params.get("threads"):
-        torch.set_num_threads(int(params["threads"]))  # process-wide: the node / replay process only
-    model = SelfCalModel.load_checkpoint(path, map_location=device)
-    depth_fn = None
-    if params.get("depth_backend") == "onnx":
-        from selfcal_ros.export import OnnxDepth
-
-        onnx_path = params.get("onnx_depth_path") or str(Path(path).with_name("depth.onnx"))
-        depth_fn = OnnxDepth(onnx_path)
-    return LoadedModel(model, device, depth_fn, path)
-
-
-def calibrator_from_params(params: dict[str, Any], nominal: Camera, start: Camera | None = None,
-                           loaded: LoadedModel | None = None) -> OnlineCalibrator:
-    """The calibrator that the node and `selfcal replay` both run, configured from the parameter table."""
-    loaded = loaded or load_model(params)
-    return OnlineCalibrator(loaded.model, nominal, CalibratorConfig.from_params(params), start=start,
-                            device=loaded.device, depth_fn=loaded.depth_fn)

@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, field
+from enum import Enum
 from typing import Callable
 
 from selfcal_ros.core.camera import PinholeCamera
@@ -35,6 +36,21 @@ class GateConfig:
     aspect_tie: bool = True           # fy follows fx, so fy is observable whenever fx is
     min_change: float = 0.001         # proposals closer than this (relative to fx) to the published K are held
     max_uncertainty: float = 0.02     # largest 1-sigma of a changed parameter, relative to fx, where one is estimated
+    min_change_sigmas: float = 2.0    # with per-parameter sigmas: a parameter moves only this many sigmas away
+
+
+class HoldReason(str, Enum):
+    """Why a round published what it did: machine-readable; the decision's text is for humans."""
+    ACCEPTED = "accepted"
+    NOT_OBSERVABLE = "not_observable"
+    IMPLAUSIBLE = "implausible"
+    COLLECTING = "collecting"
+    UNSTABLE = "unstable"
+    UNCERTAIN = "uncertain"
+    NO_CHANGE = "no_change"
+    AB_FAILED = "ab_failed"
+    DIVERGED = "diverged"
+    NO_EVIDENCE = "no_evidence"       # the estimator produced nothing (too few tracks, a failed solve)
 
 
 @dataclass(frozen=True)
@@ -49,6 +65,7 @@ class GateDecision:
     loss_candidate: float | None = None     # A/B losses, None when the decision came before the A/B test
     loss_published: float | None = None
     spread: float | None = None
+    code: HoldReason = HoldReason.NO_EVIDENCE
 
 
 def observability(excitation: dict[str, float], min_deg: float, aspect_tie: bool,
@@ -129,10 +146,14 @@ class ConfidenceGate:
         return spread
 
     def decide(self, candidate: PinholeCamera, published: PinholeCamera, excitation: dict[str, float],
-               loss_fn: Callable[[PinholeCamera], float], uncertainty: dict[str, float] | None = None
-               ) -> GateDecision:
+               loss_fn: Callable[[PinholeCamera], float], uncertainty: dict[str, float] | None = None,
+               observed: dict[str, bool] | None = None, sigma_px: dict[str, float] | None = None,
+               why: dict[str, str] | None = None) -> GateDecision:
         """One decision per round. `candidate`, `published`: at the image size; loss_fn(camera) -> held-out loss;
         uncertainty: 1-sigma of the round's estimate per parameter relative to fx (the bundle estimator's), or None.
+        observed: per parameter, whether the estimator's own evidence (window rotation, marginal sigma) observes it;
+        it replaces the rate rule (1). sigma_px: per-parameter 1-sigma (image pixels): a parameter then moves only
+        when the candidate is min_change_sigmas away from the published value. why: text per unobserved parameter.
 
         The candidate always enters the stability history, accepted or not."""
         cfg = self.config
@@ -144,45 +165,59 @@ class ConfidenceGate:
         while len(self.history) > cfg.stable_rounds:
             self.history.popleft()
 
-        obs = observability(excitation, cfg.min_excitation_deg, cfg.aspect_tie, names_of(published)[len(PARAM_NAMES):])
-        proposal = _compose(candidate, published, obs)
+        obs = (dict(observed) if observed is not None else
+               observability(excitation, cfg.min_excitation_deg, cfg.aspect_tie, names_of(published)[len(PARAM_NAMES):]))
+        take = dict(obs)
+        if sigma_px is not None:    # within noise of the published value: keep it (a change must be evidenced)
+            c, p = candidate.as_dict(), published.as_dict()
+            for n in PARAM_NAMES:
+                take[n] = take[n] and abs(c[n] - p[n]) >= cfg.min_change_sigmas * sigma_px.get(n, math.inf)
+            if cfg.aspect_tie:
+                take["fx"] = take["fy"] = take["fx"] or take["fy"]
+        proposal = _compose(candidate, published, take)
         rot = math.hypot(excitation.get("yaw", 0.0), excitation.get("pitch", 0.0))
         exc_conf = _squash(rot, cfg.min_excitation_deg)
 
-        def hold(reason: str, conf: float, **kw) -> GateDecision:
-            return GateDecision(False, reason, float(min(max(conf, 0.0), 1.0)), published, proposal, obs, **kw)
+        def hold(code: HoldReason, reason: str, conf: float, **kw) -> GateDecision:
+            return GateDecision(False, reason, float(min(max(conf, 0.0), 1.0)), published, proposal, obs, code=code,
+                                **kw)
 
         excitation_text = (f"yaw {excitation.get('yaw', 0.0):.2f}, pitch {excitation.get('pitch', 0.0):.2f} deg/frame")
         all_names = names_of(published)
         names = [n for n in all_names if obs[n]]
         if not names:
-            return hold(f"hold: not observable ({excitation_text} < {cfg.min_excitation_deg:g}); "
+            because = (", ".join(f"{n}: {why[n]}" for n in all_names if n in why) if why else
+                       f"{excitation_text} < {cfg.min_excitation_deg:g}")
+            return hold(HoldReason.NOT_OBSERVABLE, f"hold: not observable ({because}); "
                         f"{', '.join(all_names)} keep the published values", 0.0)
         kept = [n for n in all_names if not obs[n]]
         kept_text = f"; {', '.join(kept)} not observable, kept" if kept else ""
+        if sigma_px is not None:
+            within = [n for n in names if not take[n]]
+            kept_text += f"; {', '.join(within)} within {cfg.min_change_sigmas:g} sigma, kept" if within else ""
 
         for n in names:
             dev = _deviation(proposal, self.nominal, n)
             if dev > cfg.max_deviation and _is_shape(n):
-                return hold(f"hold: implausible {n} = {proposal.as_dict()[n]:.4f}, {dev:.3f} off nominal "
+                return hold(HoldReason.IMPLAUSIBLE, f"hold: implausible {n} = {proposal.as_dict()[n]:.4f}, {dev:.3f} off nominal "
                             f"{self.nominal.as_dict()[n]:.4f} (max {cfg.max_deviation:g})", 0.0)
             if dev > cfg.max_deviation:
-                return hold(f"hold: implausible {n} = {getattr(proposal, n):.1f}, {100 * dev:.0f} % off nominal "
+                return hold(HoldReason.IMPLAUSIBLE, f"hold: implausible {n} = {getattr(proposal, n):.1f}, {100 * dev:.0f} % off nominal "
                             f"{getattr(self.nominal, n):.1f} (max {100 * cfg.max_deviation:.0f} %)", 0.0)
 
         if len(self.history) < cfg.stable_rounds:
-            return hold(f"hold: collecting rounds for stability ({len(self.history)}/{cfg.stable_rounds})",
+            return hold(HoldReason.COLLECTING, f"hold: collecting rounds for stability ({len(self.history)}/{cfg.stable_rounds})",
                         0.5 * exc_conf)
         spread = self._spread(names)
         stab_conf = 1.0 / (1.0 + spread / max(cfg.stability_tol, 1e-12))
         if spread > cfg.stability_tol:
-            return hold(f"hold: unstable, spread {100 * spread:.2f} % over {cfg.stable_rounds} rounds "
+            return hold(HoldReason.UNSTABLE, f"hold: unstable, spread {100 * spread:.2f} % over {cfg.stable_rounds} rounds "
                         f"> {100 * cfg.stability_tol:.2f} %", math.sqrt(stab_conf * exc_conf) * 0.5, spread=spread)
 
         unsure = {n: v for n, v in (uncertainty or {}).items() if n in names and not v <= cfg.max_uncertainty}
         if unsure:
             text = ", ".join(f"{n} {100 * v:.2f} %" for n, v in unsure.items())
-            return hold(f"hold: uncertain, 1-sigma {text} of fx > {100 * cfg.max_uncertainty:.2f} %",
+            return hold(HoldReason.UNCERTAIN, f"hold: uncertain, 1-sigma {text} of fx > {100 * cfg.max_uncertainty:.2f} %",
                         math.sqrt(stab_conf * exc_conf) * 0.5, spread=spread)
 
         moved = {n: abs(getattr(proposal, n) - getattr(published, n)) / published.fx for n in names
@@ -194,7 +229,7 @@ class ConfidenceGate:
         change = max(moved.values(), default=0.0)
         changed = tuple(n for n in names if moved.get(n, 0.0) >= cfg.min_change)
         if change < cfg.min_change:
-            return hold(f"hold: candidate within {100 * change:.3f} % of the published K (min change "
+            return hold(HoldReason.NO_CHANGE, f"hold: candidate within {100 * change:.3f} % of the published K (min change "
                         f"{100 * cfg.min_change:.2f} %)", math.sqrt(stab_conf * exc_conf), spread=spread)
 
         loss_c, loss_p = float(loss_fn(proposal)), float(loss_fn(published))
@@ -202,8 +237,9 @@ class ConfidenceGate:
         conf = (stab_conf * exc_conf * _squash(gain, 0.01)) ** (1.0 / 3.0)
         ab = f"held-out loss {loss_p:.5f} -> {loss_c:.5f} ({-100 * gain:+.2f} %)"
         if not math.isfinite(loss_c) or gain <= cfg.min_loss_gain:
-            return hold(f"hold: A/B test failed, {ab}, need a gain > {100 * cfg.min_loss_gain:.2f} %", conf,
+            return hold(HoldReason.AB_FAILED, f"hold: A/B test failed, {ab}, need a gain > {100 * cfg.min_loss_gain:.2f} %", conf,
                         loss_candidate=loss_c, loss_published=loss_p, spread=spread)
         return GateDecision(True, f"accepted: {ab}; spread {100 * spread:.2f} % over {cfg.stable_rounds} rounds; "
                             f"{excitation_text}; changed {', '.join(changed)}{kept_text}",
-                            float(min(max(conf, 0.0), 1.0)), proposal, proposal, obs, changed, loss_c, loss_p, spread)
+                            float(min(max(conf, 0.0), 1.0)), proposal, proposal, obs, changed, loss_c, loss_p, spread,
+                            HoldReason.ACCEPTED)

@@ -2,9 +2,10 @@
 
 Scene (world frame: x right, y down, z forward; ground at y = CAMERA_HEIGHT): a road with sidewalks; on both sides
 building facades at three setbacks plus a tall back row, so the view is closed by walls at varied depths; parked
-cars, poles and kiosks as boxes; a backdrop sphere of radius BACKDROP_M around the camera so every ray ends at a
-finite depth. The backdrop (seen only at the street's far end and above low roofs) is textured by direction, i.e. it
-moves like a scene at infinity while its depth reads BACKDROP_M: a warp with the true depth misplaces it by about
+cars, poles and kiosks as boxes; optionally cars driving along the street (`Movers`); a backdrop sphere of radius
+BACKDROP_M around the camera so every ray ends at a finite depth. The backdrop (seen only at the street's far end
+and above low roofs) is textured by direction, i.e. it moves like a scene at infinity while its depth reads
+BACKDROP_M: a warp with the true depth misplaces it by about
 |translation| x |pixel - principal point| / BACKDROP_M (1 px at 90 px from the principal point for 1 m), which its
 smooth cloud/skyline texture keeps photometrically small. Rays come from the camera model's unprojection
 (`pixel_rays`), so another model (fisheye) only has to supply its own rays and box projection.
@@ -36,6 +37,11 @@ _TEXEL = (0.02, 0.02, 0.02, 0.025, 0.01, 2 * np.pi / TILE)
 # Surface codes per pixel.
 S_SKY, S_GROUND, S_BOX = 0, 1, 2
 S_FACADE = 3                            # + side * len(FACADE_X) + level
+MOVER_LANE_X = 2.9                      # driving lanes beside the camera's: right = with the camera, left = oncoming
+MOVER_SPEED = (5.0, 12.0)               # m/s along the street
+# Movers wrap within this z range around the camera: they vanish behind it and reappear at the backdrop (static
+# boxes beyond BACKDROP_M are hidden the same way), so a sequence of any length keeps its traffic.
+MOVER_WINDOW = (-20.0, BACKDROP_M)
 
 
 _CORNER_SEL = np.array([[i >> 2 & 1, i >> 1 & 1, i & 1] for i in range(8)], bool)     # box corner i: max on axis?
@@ -82,6 +88,56 @@ class StreetLayout:
     box_attr: np.ndarray
     atlas: TextureAtlas
     light_phase: np.ndarray
+
+
+@dataclass
+class Movers:
+    """Cars driving along the street (world z) at constant speed: a rigid-scene violation with exact depth.
+
+    size (N, 3) [width x, height y, length z] metres; lane_x (N,) centre x; s0 (N,) metres ahead of the camera at
+    t = 0; speed (N,) m/s along +z (negative = oncoming); attr (N, 6) float32 rows as StreetLayout.box_attr;
+    ref_t, ref_z (F,) the camera's z along its trajectory (interpolated linearly), which only the wrap follows."""
+    size: np.ndarray
+    lane_x: np.ndarray
+    s0: np.ndarray
+    speed: np.ndarray
+    attr: np.ndarray
+    ref_t: np.ndarray
+    ref_z: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.s0)
+
+    def boxes_at(self, time_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """(box_min (N, 3), box_max (N, 3)) float32 at time_s."""
+        lo, hi = MOVER_WINDOW
+        z_cam = float(np.interp(time_s, self.ref_t, self.ref_z))
+        z = self.ref_z[0] + self.s0 + self.speed * time_s
+        # Whole laps of the window only: between wraps a mover's velocity is exactly `speed`.
+        z = z - np.floor((z - z_cam - lo) / (hi - lo)) * (hi - lo)
+        w, h, length = self.size.T
+        bmin = np.stack([self.lane_x - w / 2, CAMERA_HEIGHT - h, z - length / 2], 1)
+        bmax = np.stack([self.lane_x + w / 2, np.full_like(w, CAMERA_HEIGHT), z + length / 2], 1)
+        return bmin.astype(np.float32), bmax.astype(np.float32)
+
+
+def make_movers(seed: int, n: int, ref_t: np.ndarray, ref_z: np.ndarray) -> Movers:
+    """n cars (about 4.5 x 1.8 x 1.5 m), alternately in the right lane (driving with the camera) and the left lane
+    (oncoming), at 5-12 m/s. The cars of one lane share its speed and are evenly spaced along the wrap window, so
+    they never overlap each other."""
+    rng = np.random.default_rng([seed, 13])
+    lo, hi = MOVER_WINDOW
+    lane_speed = rng.uniform(*MOVER_SPEED, 2) * np.array([1.0, -1.0])
+    # The first car of each lane is in view at t = 0: the one driving along close, the oncoming one further ahead.
+    lane_s = np.array([rng.uniform(8, 35), rng.uniform(20, 70)])
+    lane = np.arange(n) % 2
+    per_lane = np.array([(lane == k).sum() for k in (0, 1)])
+    s0 = lane_s[lane] + (np.arange(n) // 2) * (hi - lo) / per_lane[lane]
+    scale = rng.uniform(0.92, 1.05, n)                    # at most 1.58 m tall: below the camera (1.65 m)
+    attr = np.column_stack([np.full(n, T_PANEL), rng.uniform(0, TILE, (n, 2)), rng.uniform(0.35, 1.3, (n, 3))])
+    return Movers(np.array([1.8, 1.5, 4.5])[None] * scale[:, None], np.where(lane == 0, MOVER_LANE_X, -MOVER_LANE_X),
+                  s0, lane_speed[lane], attr.astype(np.float32), np.asarray(ref_t, np.float64),
+                  np.asarray(ref_z, np.float64))
 
 
 def make_atlas(seed: int) -> TextureAtlas:
@@ -166,14 +222,15 @@ def build_layout(seed: int, z_lo: float, z_hi: float, atlas: TextureAtlas) -> St
 class StreetRenderer:
     """Renders (image, depth) of a StreetLayout for one camera (intrinsics fixed at construction).
 
-    rays: (3, H, W) float32 camera-frame rays from the camera model; depth is z-depth = t * ray_z."""
+    rays: (3, H, W) float32 camera-frame rays from the camera model; depth is z-depth = t * ray_z. movers: cars whose
+    boxes follow `render`'s time_s (indexed after the layout's static boxes)."""
 
     # Lambertian-like constant shade per box face (axis, facing sign): fixed sun, so it never changes over time.
     _BOX_SHADE = np.array([[0.8, 0.95], [1.05, 0.6], [0.88, 0.7]], np.float32)   # [axis][face normal -/+]
 
     def __init__(self, layout: StreetLayout, K: np.ndarray, width: int, height: int, lod_bias: float = 0.5,
                  rays: np.ndarray | None = None, project: Callable[[np.ndarray], np.ndarray] | None = None,
-                 wide: bool = False):
+                 wide: bool = False, movers: Movers | None = None):
         # rays / project: another camera model's unprojection (3, H, W) and projection ((3, N) -> (2, N));
         # default pinhole from K. Bounding rectangles of boxes use `project`, so it must be conservative.
         # wide=True (fisheye): rays are unit vectors that may point sideways or backwards, so depth is the range
@@ -190,7 +247,9 @@ class StreetRenderer:
         self.lod_bias = lod_bias
         # Per-surface colour x fixed sun shading: [sky, road, paving, buildings..., boxes x 3 axes x 2 facings].
         L = layout
-        box_rows = (L.box_attr[:, None, None, 3:6] * self._BOX_SHADE[None, :, :, None]).reshape(-1, 3)
+        self.movers = movers if movers is not None and len(movers) else None
+        self._box_attr = L.box_attr if self.movers is None else np.concatenate([L.box_attr, self.movers.attr])
+        box_rows = (self._box_attr[:, None, None, 3:6] * self._BOX_SHADE[None, :, :, None]).reshape(-1, 3)
         self._tints = np.concatenate([np.array([[1.0] * 3, [1.0] * 3, [1.08] * 3], np.float32),
                                       L.buildings[:, 3:6] * L.buildings[:, 6:7], box_rows]).astype(np.float32)
 
@@ -216,7 +275,9 @@ class StreetRenderer:
         self._facades(dx, dy, dz, ox, oy, oz, t, surf)
         box_id = np.full(H * W, -1, np.int32)
         box_axis = np.zeros(H * W, np.int8)
-        self._boxes(d, o, R, t.reshape(H, W), surf.reshape(H, W), box_id.reshape(H, W), box_axis.reshape(H, W))
+        bmin, bmax = self.boxes_at(time_s)
+        self._boxes(d, o, R, t.reshape(H, W), surf.reshape(H, W), box_id.reshape(H, W), box_axis.reshape(H, W),
+                    bmin, bmax)
 
         # z-depth for z = 1 rays (pinhole); the range for wide cameras (ray_z holds |ray| there).
         depth = t * self.ray_z.ravel()
@@ -225,8 +286,16 @@ class StreetRenderer:
             # where a 90 m depth would misplace it by ~0.6 deg per metre of travel, so it reports SKY_RANGE_M.
             depth[surf == S_SKY] = SKY_RANGE_M
         depth = depth.reshape(H, W)
-        image = self._shade(dx, dy, dz, dnorm, ox, oy, oz, t, surf, box_id, box_axis, time_s)
+        image = self._shade(dx, dy, dz, dnorm, ox, oy, oz, t, surf, box_id, box_axis, time_s, bmin)
         return image, depth.astype(np.float32)
+
+    def boxes_at(self, time_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """All boxes at time_s: (box_min (M, 3), box_max (M, 3)) float32, the layout's then the movers'."""
+        L = self.layout
+        if self.movers is None:
+            return L.box_min, L.box_max
+        mmin, mmax = self.movers.boxes_at(time_s)
+        return np.concatenate([L.box_min, mmin]), np.concatenate([L.box_max, mmax])
 
     def _facades(self, dx, dy, dz, ox, oy, oz, t, surf) -> None:
         """Ray hits on the facade planes x = +-FACADE_X[k], nearest setback first; updates t and surf in place."""
@@ -249,23 +318,23 @@ class StreetRenderer:
                 # Settled pixels (hit here, or something nearer than this plane) skip the planes behind.
                 idx = idx[closer & ~hit]
 
-    def _boxes(self, d, o, R, t, surf, box_id, box_axis) -> None:
-        """Slab tests of each box against the rays inside its projected bounding rectangle; in-place updates."""
-        L = self.layout
-        if len(L.box_min) == 0:
+    def _boxes(self, d, o, R, t, surf, box_id, box_axis, bmin, bmax) -> None:
+        """Slab tests of each box (corners bmin, bmax (M, 3)) against the rays inside its projected bounding
+        rectangle; in-place updates."""
+        if len(bmin) == 0:
             return
         H, W = self.height, self.width
         Rt = R.T.astype(np.float64)
-        centers = 0.5 * (L.box_min + L.box_max)
+        centers = 0.5 * (bmin + bmax)
         cz = (centers - o) @ Rt.T
         if self.wide:
-            self._boxes_hit(d, o, t, surf, box_id, box_axis, *self._cone_rects(cz, L))
+            self._boxes_hit(d, o, t, surf, box_id, box_axis, *self._cone_rects(cz, bmin, bmax), bmin, bmax)
             return
         near = np.flatnonzero((cz[:, 2] > -6.0) & (np.linalg.norm(cz, axis=1) < BACKDROP_M + 5))
         if near.size == 0:
             return
         zn = 0.05
-        corners = np.where(_CORNER_SEL[None], L.box_max[near][:, None], L.box_min[near][:, None])  # (M, 8, 3)
+        corners = np.where(_CORNER_SEL[None], bmax[near][:, None], bmin[near][:, None])  # (M, 8, 3)
         Xc = (corners - o) @ Rt.T
         front = Xc[..., 2] > zn
         rects = np.zeros((near.size, 4))
@@ -285,16 +354,17 @@ class StreetRenderer:
         lim = np.array([W, W, H, H], np.float64)
         r0 = np.clip(np.floor(rects - 1), 0, lim).astype(int)
         r1 = np.clip(np.ceil(rects + 2), 0, lim).astype(int)
-        self._boxes_hit(d, o, t, surf, box_id, box_axis, near, r0, r1)
+        self._boxes_hit(d, o, t, surf, box_id, box_axis, near, r0, r1, bmin, bmax)
 
-    def _cone_rects(self, cz: np.ndarray, L: StreetLayout) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _cone_rects(self, cz: np.ndarray, bmin: np.ndarray, bmax: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Wide cameras: pixel rectangles of each box's bounding cone (conservative for any camera model).
 
         cz (M, 3) box centres in the camera frame -> (near (K,) box indices, r0 (K, 4), r1 (K, 4)) as in _boxes."""
         H, W = self.height, self.width
         dist = np.linalg.norm(cz, axis=1)
         near = np.flatnonzero(dist < BACKDROP_M + 5)
-        radius = 0.5 * np.linalg.norm(L.box_max[near] - L.box_min[near], axis=1)
+        radius = 0.5 * np.linalg.norm(bmax[near] - bmin[near], axis=1)
         dist = dist[near]
         # Half-angle of the cone around the sphere enclosing the box (a hair wider for float32 rounding);
         # a camera inside that sphere may see the box anywhere.
@@ -314,18 +384,18 @@ class StreetRenderer:
             r1[j, 3] = H - rows[some, ::-1].argmax(axis=1)
         return near, r0, r1
 
-    def _boxes_hit(self, d, o, t, surf, box_id, box_axis, near: np.ndarray, r0: np.ndarray, r1: np.ndarray) -> None:
+    def _boxes_hit(self, d, o, t, surf, box_id, box_axis, near: np.ndarray, r0: np.ndarray, r1: np.ndarray,
+                   bmin: np.ndarray, bmax: np.ndarray) -> None:
         """Slab tests of boxes near[j] against the rays in the pixel rectangles
         [r0[j, 0], r1[j, 1]) x [r0[j, 2], r1[j, 3]); updates t, surf, box_id, box_axis in place."""
-        L = self.layout
         for j in np.flatnonzero((r1[:, 1] > r0[:, 0]) & (r1[:, 3] > r0[:, 2])):
             m = near[j]
             u0, u1, v0, v1 = r0[j, 0], r1[j, 1], r0[j, 2], r1[j, 3]
             dd = d[:, v0:v1, u0:u1]
             with np.errstate(divide="ignore", invalid="ignore"):
                 inv = 1.0 / dd
-                ta = (L.box_min[m][:, None, None] - o[:, None, None]) * inv
-                tb = (L.box_max[m][:, None, None] - o[:, None, None]) * inv
+                ta = (bmin[m][:, None, None] - o[:, None, None]) * inv
+                tb = (bmax[m][:, None, None] - o[:, None, None]) * inv
             tmin = np.minimum(ta, tb)
             tn = tmin.max(axis=0)
             tf = np.maximum(ta, tb).min(axis=0)
@@ -338,8 +408,10 @@ class StreetRenderer:
             box_id[v0:v1, u0:u1][hit] = m
             box_axis[v0:v1, u0:u1][hit] = tmin.argmax(axis=0)[hit]
 
-    def _shade(self, dx, dy, dz, dnorm, ox, oy, oz, t, surf, box_id, box_axis, time_s: float) -> np.ndarray:
-        """Texture coordinates, level of detail and shading per surface, then one trilinear atlas lookup."""
+    def _shade(self, dx, dy, dz, dnorm, ox, oy, oz, t, surf, box_id, box_axis, time_s: float,
+               bmin: np.ndarray) -> np.ndarray:
+        """Texture coordinates, level of detail and shading per surface, then one trilinear atlas lookup.
+        bmin (M, 3): this frame's box corners, which anchor box textures (a mover carries its texture along)."""
         L = self.layout
         H, W = self.height, self.width
         P = H * W
@@ -377,9 +449,9 @@ class StreetRenderer:
         if bx.size:
             m = box_id[bx]
             ax = box_axis[bx].astype(np.int64)
-            attr = L.box_attr[m]
+            attr = self._box_attr[m]
             tex[bx] = attr[:, 0].astype(np.int32)
-            rel = np.stack([px[bx], py[bx], pz[bx]], 1) - L.box_min[m]
+            rel = np.stack([px[bx], py[bx], pz[bx]], 1) - bmin[m]
             # Face coordinates: the two axes other than the face normal.
             a1 = np.where(ax == 0, 2, 0)
             a2 = np.where(ax == 1, 2, 1)

@@ -8,6 +8,10 @@ own unprojection. For a fisheye: depth is the RANGE (metres along the unit ray, 
 with; the sky / backdrop, textured as if at infinity, reads scene.SKY_RANGE_M = 1000 m), `valid` marks the lens'
 image circle (pixels outside it are black with depth 0), K / K_nominal hold the
 native (fx, fy, cx, cy) and `camera` / `camera_nominal` the full native cameras; bags carry their `equidistant` fit.
+
+Realism options (all off by default, seeded, and random access: frame i depends on (seed, i) only): `movers` cars
+driving along the street (scene.Movers: in depth too, a rigid-scene violation), and `camera_effects` on the image:
+motion blur, exposure drift and sensor noise.
 """
 from __future__ import annotations
 
@@ -16,12 +20,13 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any, Iterator
 
+import cv2
 import numpy as np
 
 from selfcal_ros.data.camerainfo import KITTI_K, KITTI_SIZE, camera_info_dict, make_K, perturb_K, scale_K
 from selfcal_ros.data.motion import MOTIONS, make_trajectory
 from selfcal_ros.data.texture import TextureAtlas
-from selfcal_ros.data.scene import BACKDROP_M, StreetLayout, StreetRenderer, build_layout, make_atlas
+from selfcal_ros.data.scene import BACKDROP_M, StreetLayout, StreetRenderer, build_layout, make_atlas, make_movers
 from selfcal_ros.data.scene import pixel_rays as _pixel_rays  # noqa: F401  (the camera-model hook: rays per pixel)
 
 CAMERA_MODELS = ("pinhole", "ucm", "eucm", "ds")
@@ -29,6 +34,7 @@ CAMERA_MODELS = ("pinhole", "ucm", "eucm", "ds")
 FRAME_RATE_HZ = 10.0
 EPOCH_NS = 1_600_000_000 * 10**9     # first synthetic stamp (2020-09-13 UTC): a plausible, fixed wall-clock time
 FRAME_ID = "camera"
+EXPOSURE_STEP_FRAMES = 20            # exposure may step at these boundaries (2 s at 10 Hz)
 
 
 @dataclass
@@ -126,6 +132,66 @@ def _check(motion: str, frames: int, width: int, height: int, pitch_roll: float,
         raise ValueError(f"nominal_error must be in [0, 1), got {nominal_error}")
 
 
+def _check_effects(movers: int, noise: float, exposure: float, blur: float) -> None:
+    if not 0 <= movers <= 100 or int(movers) != movers:
+        raise ValueError(f"movers must be a whole number in [0, 100], got {movers}")
+    if not 0 <= noise <= 255:          # also refuses NaN
+        raise ValueError(f"noise must be in [0, 255] grey levels, got {noise}")
+    if not 0 <= exposure < 1:
+        raise ValueError(f"exposure must be in [0, 1) (a fraction of the gain), got {exposure}")
+    if not 0 <= blur <= 200:
+        raise ValueError(f"blur must be in [0, 200] pixels, got {blur}")
+
+
+def exposure_gain(seed: int, index: int, amp: float) -> float:
+    """Global gain of frame `index`, within [1 - amp, 1 + amp]: a smooth drift of +-0.6 amp (a 6-15 s sine whose
+    phase wanders with a 10-25 s one: irregular, yet spanning its range every cycle; at most 0.12 amp per frame)
+    plus a level up to +-0.4 amp that may step every EXPOSURE_STEP_FRAMES (auto-exposure jumps)."""
+    rng = np.random.default_rng([seed, 21])
+    p1, p2, ph1, ph2 = rng.uniform(6.0, 15.0), rng.uniform(10.0, 25.0), *rng.uniform(0, 2 * np.pi, 2)
+    t = index / FRAME_RATE_HZ
+    drift = 0.6 * float(np.sin(2 * np.pi * t / p1 + ph1 + 1.5 * np.sin(2 * np.pi * t / p2 + ph2)))
+    block = np.random.default_rng([seed, 22, index // EXPOSURE_STEP_FRAMES])
+    step = block.uniform(-0.4, 0.4) if block.uniform() < 0.3 else 0.0
+    return 1.0 + amp * (drift + step)
+
+
+def blur_kernel(length: float, direction: tuple[float, float] = (1.0, 0.0)) -> np.ndarray:
+    """Motion-blur kernel: a line `length` px long along direction (du, dv), anti-aliased (bilinear splats).
+
+    Returns (n, n) float32 summing to 1, n odd (centred)."""
+    d = np.asarray(direction, np.float64)
+    d = d / np.linalg.norm(d)
+    c = int(np.ceil(length / 2)) + 1
+    s = np.linspace(-length / 2, length / 2, max(2, int(np.ceil(4 * length)) + 1))
+    x, y = c + s * d[0], c + s * d[1]
+    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+    fx, fy = x - x0, y - y0
+    k = np.zeros((2 * c + 1, 2 * c + 1), np.float64)
+    for dx, dy, w in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)), (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
+        np.add.at(k, (y0 + dy, x0 + dx), w)
+    return (k / k.sum()).astype(np.float32)
+
+
+def camera_effects(image: np.ndarray, seed: int, index: int, noise: float = 0.0, exposure: float = 0.0,
+                   blur: float = 0.0, blur_dir: tuple[float, float] = (1.0, 0.0)) -> np.ndarray:
+    """What a real camera adds to rendered frame `index`, in the order light meets it: motion blur (`blur` px along
+    blur_dir), exposure gain (`exposure_gain`), Gaussian sensor noise (`noise` grey levels std per pixel and channel,
+    seeded from (seed, index)), then one rounding and saturation.
+
+    image (H, W, 3) uint8 -> (H, W, 3) uint8; with every effect 0 the input itself, untouched."""
+    if noise == 0 and exposure == 0 and blur == 0:
+        return image
+    img = image.astype(np.float32)
+    if blur > 0:
+        img = cv2.filter2D(img, -1, blur_kernel(blur, blur_dir), borderType=cv2.BORDER_REFLECT)
+    if exposure > 0:
+        img *= np.float32(exposure_gain(seed, index, exposure))
+    if noise > 0:
+        img += np.float32(noise) * np.random.default_rng([seed, 20, index]).standard_normal(img.shape, np.float32)
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
 @lru_cache(maxsize=2)
 def _atlas(seed: int) -> TextureAtlas:
     # Textures cost ~0.5 s and 30 MB; cached so repeated generate() calls with one seed are cheap (read-only).
@@ -139,14 +205,19 @@ def _layout(seed: int, z_lo: float, z_hi: float) -> StreetLayout:
 
 class SyntheticRenderer:
     """Trajectory + scene for one seed: `frames()` yields (stamp_ns, image, depth) one frame at a time, so long
-    sequences can be written without holding them in memory."""
+    sequences can be written without holding them in memory.
+
+    movers: number of cars driving along the street (scene.make_movers; in the depth too); noise (grey levels std),
+    exposure (gain fraction, < 1), blur (px): `camera_effects`. All 0 = the plain renderer, byte for byte."""
 
     def __init__(self, motion: str = "turns", frames: int = 40, seed: int = 0, width: int = 640, height: int = 192,
                  fx: float | None = None, fy: float | None = None, cx: float | None = None, cy: float | None = None,
                  pitch_roll: float = 0.3, nominal_error: float = 0.0, camera_model: str = "pinhole",
                  alpha: float | None = None, beta: float | None = None, xi: float | None = None,
-                 fov_deg: float = 190.0):
+                 fov_deg: float = 190.0, movers: int = 0, noise: float = 0.0, exposure: float = 0.0,
+                 blur: float = 0.0):
         _check(motion, frames, width, height, pitch_roll, nominal_error)
+        _check_effects(movers, noise, exposure, blur)
         if camera_model not in CAMERA_MODELS:
             raise ValueError(f"unknown camera model {camera_model!r}; expected one of {', '.join(CAMERA_MODELS)}")
         self.camera_model = camera_model
@@ -174,15 +245,18 @@ class SyntheticRenderer:
         # Scene extent in whole 50 m blocks, so nearby trajectories share one cached layout.
         z_lo = float(np.floor((z.min() - 40) / 50) * 50)
         z_hi = float(np.ceil((z.max() + BACKDROP_M + 20) / 50) * 50)
+        self.seed, self.noise, self.exposure, self.blur = int(seed), float(noise), float(exposure), float(blur)
+        self.movers = make_movers(int(seed), int(movers), np.arange(frames) / FRAME_RATE_HZ, z) if movers else None
         if camera_model == "pinhole":
-            self.renderer = StreetRenderer(_layout(int(seed), z_lo, z_hi), self.K, width, height)
+            self.renderer = StreetRenderer(_layout(int(seed), z_lo, z_hi), self.K, width, height,
+                                           movers=self.movers)
         else:
             rays, self.valid = self.camera.rays()
             # Outside the image circle any finite unit ray will do: those pixels are blacked out after rendering.
             bad = ~np.isfinite(rays).all(axis=0) | (np.linalg.norm(rays, axis=0) < 0.5)
             rays[:, bad] = np.array([0.0, 0.0, 1.0])[:, None]
             self.renderer = StreetRenderer(_layout(int(seed), z_lo, z_hi), self.K, width, height, rays=rays,
-                                           wide=True)
+                                           wide=True, movers=self.movers)
         self.stamps_ns = EPOCH_NS + np.arange(frames, dtype=np.int64) * int(1e9 / FRAME_RATE_HZ)
 
     def __len__(self) -> int:
@@ -191,10 +265,23 @@ class SyntheticRenderer:
     def render(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         """Frame i: (image (H, W, 3) uint8, depth (H, W) float32; fisheye: range, black / 0 outside `valid`)."""
         image, depth = self.renderer.render(self.poses[i], i / FRAME_RATE_HZ)
+        image = camera_effects(image, self.seed, i, self.noise, self.exposure, self.blur,
+                               self.blur_direction(i) if self.blur else (1.0, 0.0))
         if self.valid is not None:
             image[~self.valid] = 0
             depth[~self.valid] = 0.0
         return image, depth
+
+    def blur_direction(self, i: int) -> tuple[float, float]:
+        """Image direction (du, dv) of the rotational flow at the principal point over the step into frame i (frame
+        0: the first step); horizontal where the camera does not rotate (straight, stationary)."""
+        j = i if i > 0 else min(1, len(self) - 1)
+        if j > 0:
+            d = self.poses[j][:3, :3].T @ self.poses[j - 1][:3, :3][:, 2]    # frame j-1's optical axis, in frame j
+            du, dv = self.K[0, 0] * d[0] / d[2], self.K[1, 1] * d[1] / d[2]
+            if np.hypot(du, dv) > 1e-3:
+                return float(du), float(dv)
+        return 1.0, 0.0
 
     def camera_info(self, nominal: bool = True, frame_id: str = FRAME_ID) -> dict:
         """CameraInfo plain data of the nominal or true camera (fisheye: its equidistant fit)."""
@@ -211,13 +298,15 @@ def generate(motion: str = "turns", frames: int = 40, seed: int = 0, width: int 
              fx: float | None = None, fy: float | None = None, cx: float | None = None, cy: float | None = None,
              pitch_roll: float = 0.3, nominal_error: float = 0.0, camera_model: str = "pinhole",
              alpha: float | None = None, beta: float | None = None, xi: float | None = None,
-             fov_deg: float = 190.0) -> SyntheticSequence:
+             fov_deg: float = 190.0, movers: int = 0, noise: float = 0.0, exposure: float = 0.0,
+             blur: float = 0.0) -> SyntheticSequence:
     """Render a whole sequence into memory (N x H x W x 3 bytes + 4 N H W bytes of depth).
 
     camera_model pinhole | ucm | eucm | ds; alpha, beta, xi, fov_deg: fisheye shape and lens field of view
-    (defaults: FisheyeCamera.default, a 190 degree lens across the image width)."""
+    (defaults: FisheyeCamera.default, a 190 degree lens across the image width); movers, noise, exposure, blur: the
+    realism options of SyntheticRenderer (0 = off)."""
     r = SyntheticRenderer(motion, frames, seed, width, height, fx, fy, cx, cy, pitch_roll, nominal_error,
-                          camera_model, alpha, beta, xi, fov_deg)
+                          camera_model, alpha, beta, xi, fov_deg, movers, noise, exposure, blur)
     images = np.empty((frames, height, width, 3), np.uint8)
     depth = np.empty((frames, height, width), np.float32)
     for i in range(frames):

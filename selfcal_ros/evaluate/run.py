@@ -9,9 +9,9 @@ import torch
 from torch.utils.data import DataLoader
 
 from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.data.clips import Clip
+from selfcal_ros.data.datasets import EvalFrames
 from selfcal_ros.evaluate.metrics import DepthMetricAccumulator, intrinsics_error
-from selfcal_ros.train.clips import Clip
-from selfcal_ros.train.datasets import EvalFrames
 
 DepthFn = Callable[[torch.Tensor], torch.Tensor]  # img (B, 3, H, W) in [0, 1] -> depth (B, 1, H, W)
 

@@ -19,7 +19,7 @@ import torch
 
 from selfcal_ros.core.bundle import bundle_adjust, track_triplet
 from selfcal_ros.core.gate import PARAM_NAMES
-from selfcal_ros.train.datasets import TripletDataset, to_tensor
+from selfcal_ros.data.datasets import TripletDataset, to_tensor
 
 
 @dataclass(frozen=True)

@@ -7,9 +7,9 @@ from pathlib import Path
 import cv2
 
 from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.data.clips import FileClip
 from selfcal_ros.data.kitti import camera_intrinsics, load_split, read_calib
 from selfcal_ros.errors import UserError
-from selfcal_ros.train.clips import FileClip
 
 _EXTS = (".png", ".jpg")  # eigen_zhou users often convert to jpg, as Monodepth2 suggests
 

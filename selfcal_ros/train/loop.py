@@ -10,7 +10,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from selfcal_ros.core.model import SelfCalModel
-from selfcal_ros.train.datasets import TripletDataset
+from selfcal_ros.data.datasets import TripletDataset
 from selfcal_ros.train.ddp import DistContext, broadcast_buffers, mean_across_ranks
 from selfcal_ros.train.progress import TrainLog
 from selfcal_ros.train.sampler import ResumableSampler

@@ -9,9 +9,9 @@ from pathlib import Path
 
 from selfcal_ros.core.camera import PinholeCamera
 from selfcal_ros.core.model import ModelConfig, SelfCalModel
+from selfcal_ros.data.datasets import TripletDataset
 from selfcal_ros.errors import UserError
 from selfcal_ros.train.augment import Augment
-from selfcal_ros.train.datasets import TripletDataset
 from selfcal_ros.train.ddp import DistContext
 from selfcal_ros.train.loop import FREEZABLE, LoopConfig
 from selfcal_ros.train.sources import bag_clips, parse_int_list, synthetic_clips

@@ -7,8 +7,8 @@ from typing import Iterable
 import numpy as np
 
 from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.data.clips import ArrayClip, Clip, all_centers, gap_free_centers, resize_rgb
 from selfcal_ros.errors import UserError
-from selfcal_ros.train.clips import ArrayClip, Clip, all_centers, gap_free_centers, resize_rgb
 
 
 def parse_int_list(text: str) -> list[int]:

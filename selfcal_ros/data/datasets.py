@@ -1,13 +1,17 @@
 """Triplet datasets over clips: what the training loop and the evaluator iterate."""
 from __future__ import annotations
 
+from typing import Callable
+
 import numpy as np
 import torch
 from torch.utils.data import Dataset
 
 from selfcal_ros.core.camera import PinholeCamera
-from selfcal_ros.train.augment import Augment
-from selfcal_ros.train.clips import Clip
+from selfcal_ros.data.clips import Clip
+
+# frames (T, 3, H, W) in [0, 1], a seeded Generator -> augmented frames (e.g. selfcal_ros.train.augment.Augment)
+AugmentFn = Callable[[torch.Tensor, np.random.Generator], torch.Tensor]
 
 
 def to_tensor(img: np.ndarray) -> torch.Tensor:
@@ -23,7 +27,7 @@ class TripletDataset(Dataset):
     resuming mid-epoch, or using any number of loader workers, gives the bytes an uninterrupted run sees.
     """
 
-    def __init__(self, clips: list[Clip], width: int, height: int, augment: Augment | None = None, seed: int = 0,
+    def __init__(self, clips: list[Clip], width: int, height: int, augment: AugmentFn | None = None, seed: int = 0,
                  with_depth: bool = False, with_pose: bool = False):
         self.clips = clips
         self.with_pose = with_pose  # also return the true T_src_tgt of both sources, "pose": (2, 4, 4) [prev, next]

@@ -1,0 +1,136 @@
+"""Corner tracks that persist across keyframes: the geometric front end of the window estimator.
+
+Why long tracks: a triplet sees one frame of rotation, a track kept over a turn sees tens of degrees, and that
+rotation is what makes the focal length and the principal point observable (docs/DESIGN.md, "real video").
+Each new keyframe:
+- pyramidal LK from the previous keyframe, kept only where the backward flow returns within `fb_px`;
+- fundamental-matrix RANSAC on the pair: a point that breaks the dominant (static-scene) epipolar geometry is an
+  independently moving object, and its whole track is rejected;
+- replenishment up to `max_corners`, away from the surviving tracks, at the full tracking resolution.
+Pure numpy + OpenCV; no torch, no ROS.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+_LK = dict(winSize=(21, 21), maxLevel=3, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
+
+
+@dataclass
+class FrameTracks:
+    """One keyframe's observations: ids (N,) int64 track ids, pts (N, 2) float32 pixels at the tracking size."""
+    kf: int
+    stamp: float
+    ids: np.ndarray
+    pts: np.ndarray
+
+
+@dataclass
+class TrackerConfig:
+    max_corners: int = 600
+    min_distance_px: float = 12.0
+    quality: float = 0.005
+    fb_px: float = 1.0              # forward-backward round trip allowed, tracking pixels
+    ransac_px: float = 1.0          # epipolar distance of an inlier, tracking pixels
+    min_pair_tracks: int = 20       # below this a pair has no usable geometry: the tracks are restarted
+
+
+@dataclass
+class WindowTracker:
+    """Tracks over a sliding window of keyframes (the `window` newest). `add(kf, stamp, grey, mask)` per keyframe.
+
+    A track id appears in consecutive keyframes only; an id in `rejected` failed an epipolar check and is never
+    used (its earlier observations included)."""
+    config: TrackerConfig = field(default_factory=TrackerConfig)
+    window: int = 64
+    frames: list[FrameTracks] = field(default_factory=list)
+    rejected: set[int] = field(default_factory=set)
+    _next_id: int = 0
+    _prev_grey: np.ndarray | None = None
+    lost_all: int = 0               # keyframes where no track survived from the previous one
+
+    def reset(self) -> None:
+        self.frames.clear()
+        self.rejected.clear()
+        self._prev_grey = None
+
+    def add(self, kf: int, stamp: float, grey: np.ndarray, mask: np.ndarray | None = None) -> FrameTracks:
+        """grey (h, w) uint8 at the tracking size; mask (h, w) bool/uint8 where corners may be (a lens circle)."""
+        cfg = self.config
+        ids = np.zeros(0, np.int64)
+        pts = np.zeros((0, 2), np.float32)
+        prev = self.frames[-1] if self.frames else None
+        if prev is not None and self._prev_grey is not None and self._prev_grey.shape == grey.shape and len(prev.ids):
+            ids, pts = self._follow(prev, grey)
+            if len(ids) == 0:
+                self.lost_all += 1
+        pts, ids = self._replenish(grey, pts, ids, mask)
+        ft = FrameTracks(kf, stamp, ids, pts)
+        self.frames.append(ft)
+        self._prev_grey = grey
+        while len(self.frames) > self.window:
+            self.frames.pop(0)
+        if len(self.rejected) > 50_000:     # ids only grow: forget rejections older than the window
+            alive = {int(i) for f in self.frames for i in f.ids}
+            self.rejected &= alive
+        return ft
+
+    def _follow(self, prev: FrameTracks, grey: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """LK + forward-backward + epipolar RANSAC from the previous keyframe -> surviving (ids, pts)."""
+        cfg = self.config
+        p0 = prev.pts.reshape(-1, 1, 2)
+        p1, st1, _ = cv2.calcOpticalFlowPyrLK(self._prev_grey, grey, p0, None, **_LK)
+        if p1 is None:
+            return np.zeros(0, np.int64), np.zeros((0, 2), np.float32)
+        pb, st2, _ = cv2.calcOpticalFlowPyrLK(grey, self._prev_grey, p1, None, **_LK)
+        h, w = grey.shape
+        p1 = p1.reshape(-1, 2)
+        fb = np.linalg.norm(pb.reshape(-1, 2) - prev.pts, axis=1)
+        ok = ((st1.reshape(-1) == 1) & (st2.reshape(-1) == 1) & (fb < cfg.fb_px)
+              & (p1[:, 0] >= 0) & (p1[:, 0] <= w - 1) & (p1[:, 1] >= 0) & (p1[:, 1] <= h - 1))
+        ids, a, b = prev.ids[ok], prev.pts[ok], p1[ok]
+        if len(ids) < cfg.min_pair_tracks:
+            return np.zeros(0, np.int64), np.zeros((0, 2), np.float32)
+        moved = np.linalg.norm(b - a, axis=1)
+        if np.median(moved) > 0.5:          # a pair with no motion has no epipolar geometry to test against
+            F, inl = cv2.findFundamentalMat(a, b, cv2.FM_RANSAC, cfg.ransac_px, 0.999, 2000)
+            if F is not None and inl is not None and F.shape == (3, 3):
+                bad = inl.reshape(-1) == 0
+                self.rejected.update(int(i) for i in ids[bad])
+                ids, b = ids[~bad], b[~bad]
+        keep = np.array([int(i) not in self.rejected for i in ids], bool)
+        return ids[keep], b[keep].astype(np.float32)
+
+    def _replenish(self, grey: np.ndarray, pts: np.ndarray, ids: np.ndarray, mask: np.ndarray | None
+                   ) -> tuple[np.ndarray, np.ndarray]:
+        cfg = self.config
+        need = cfg.max_corners - len(ids)
+        if need < cfg.max_corners // 10:
+            return pts, ids
+        m = np.full(grey.shape, 255, np.uint8) if mask is None else (np.asarray(mask) > 0).astype(np.uint8) * 255
+        r = max(1, int(round(cfg.min_distance_px)))
+        for x, y in pts:
+            cv2.circle(m, (int(round(x)), int(round(y))), r, 0, -1)
+        new = cv2.goodFeaturesToTrack(grey, need, cfg.quality, cfg.min_distance_px, mask=m, blockSize=7)
+        if new is None:
+            return pts, ids
+        new = new.reshape(-1, 2).astype(np.float32)
+        new_ids = np.arange(self._next_id, self._next_id + len(new), dtype=np.int64)
+        self._next_id += len(new)
+        return np.concatenate([pts, new]), np.concatenate([ids, new_ids])
+
+    def observations(self, keyframes: set[int] | None = None, min_obs: int = 3
+                     ) -> dict[int, list[tuple[int, np.ndarray]]]:
+        """track id -> [(index into self.frames, (2,) pixel), ...] for tracks with >= min_obs observations in the
+        chosen keyframes (all in the window when None), rejected tracks excluded."""
+        out: dict[int, list[tuple[int, np.ndarray]]] = {}
+        for fi, f in enumerate(self.frames):
+            if keyframes is not None and f.kf not in keyframes:
+                continue
+            for i, p in zip(f.ids.tolist(), f.pts):
+                if i not in self.rejected:
+                    out.setdefault(i, []).append((fi, p))
+        return {i: o for i, o in out.items() if len(o) >= min_obs}

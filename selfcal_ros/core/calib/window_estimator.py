@@ -1,0 +1,169 @@
+"""The geometric estimator of the default path: keyframes -> long tracks -> GTSAM window bundle -> evidence.
+
+`WindowEstimator` owns the tracker (tracks.py), the bundle state (window_ba.py) and the learned depth of each
+keyframe (the landmark prior). The calibrator pushes keyframes as they arrive; a round, on the worker thread,
+tracks the keyframes pushed since the last one, solves the window, and turns the solve into the gate's evidence:
+per parameter, whether the data observes it (window rotation about the right axis and a small marginal sigma).
+
+Keyframes are split by index: every `holdout_every`-th is held out of the solve and only scores K in the gate's
+geometric A/B (`held_out_cost`), so the A/B never judges a K on the observations it was fitted to.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import torch
+
+from selfcal_ros.core.calib.tracks import TrackerConfig, WindowTracker
+from selfcal_ros.core.calib.window_ba import PARAMS, WindowBundle, WindowConfig, WindowResult
+from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.keyframes import Keyframe
+
+DepthBatch = Callable[[torch.Tensor], torch.Tensor]   # (B, 3, h, w) [0, 1] -> (B, 1, h, w) z-depth
+
+
+@dataclass(frozen=True)
+class Evidence:
+    """What one window round says about each parameter (image-size pixels)."""
+    result: WindowResult
+    candidate: PinholeCamera             # at the image size
+    sigma_px: dict[str, float]           # 1-sigma at the image size
+    observed: dict[str, bool]            # rotation and sigma support a change
+    why: dict[str, str]                  # per unobserved parameter: what it lacked
+    excitation: dict[str, float]         # deg: window ranges ("yaw", "pitch") and rates ("yaw_rate", ...)
+    ms_per_keyframe: float
+
+
+@dataclass
+class WindowEstimator:
+    window: int = 64
+    holdout_every: int = 4
+    min_rotation_deg: float = 5.0        # window rotation range about an axis before it observes anything
+    max_sigma_focal: float = 0.01        # 1-sigma of the focal relative to it
+    max_sigma_px: float = 4.0            # 1-sigma of cx, cy in image pixels
+    aspect_tie: bool = True
+    # The marginal sigma assumes unbiased tracks; measured on synthetic turns (640x192, 60 frames, 2 seeds) the
+    # error of fx was 2-4x its sigma and of cy up to 12x (KLT drift along the weak directions). Sigmas are
+    # reported this many times larger, so that the gate's "min_change_sigmas" means what it says.
+    sigma_inflation: float = 3.0
+    config: WindowConfig = field(default_factory=WindowConfig)
+    tracker: WindowTracker = field(init=False)
+    bundle: WindowBundle | None = field(init=False, default=None)
+    _pending: list[Keyframe] = field(init=False, default_factory=list)
+    _depth: dict[int, np.ndarray] = field(init=False, default_factory=dict)     # kf -> (h, w) net-size depth
+    keyframe_ms: list[float] = field(init=False, default_factory=list)        # per-keyframe round cost
+    _track_size: tuple[int, int] = field(init=False, default=(0, 0))          # (h, w) of the tracking images
+
+    def __post_init__(self) -> None:
+        self.tracker = WindowTracker(TrackerConfig(), self.window)
+
+    def reset(self) -> None:
+        """Forget tracks, poses and points (a size change, a time jump, a new reference)."""
+        self.tracker.reset()
+        self.bundle = None
+        self._pending.clear()
+        self._depth.clear()
+
+    def push(self, kf: Keyframe) -> None:
+        """A new keyframe (needs kf.grey at the tracking size); tracked at the next round, on the worker."""
+        self._pending.append(kf)
+
+    def is_held(self, kf: int) -> bool:
+        return self.holdout_every > 0 and kf % self.holdout_every == self.holdout_every - 1
+
+    @torch.no_grad()
+    def _ingest(self, depth_fn: DepthBatch) -> int:
+        """Learned depth (or the known one) and tracks of the pending keyframes -> how many."""
+        pending, self._pending = self._pending, []
+        if not pending:
+            return 0
+        images = torch.stack([k.image for k in pending])
+        need = [i for i, k in enumerate(pending) if k.depth is None]
+        depth = depth_fn(images[need]) if need else None
+        for j, i in enumerate(need):
+            self._depth[pending[i].index] = depth[j, 0].float().cpu().numpy()
+        for k in pending:
+            if k.depth is not None:
+                self._depth[k.index] = k.depth[0].float().cpu().numpy()
+            self.tracker.add(k.index, k.stamp, k.grey)
+        alive = {f.kf for f in self.tracker.frames}
+        for kf in [k for k in self._depth if k not in alive]:
+            del self._depth[kf]
+        return len(pending)
+
+    def _depth_at(self, kf: int, pts: np.ndarray) -> np.ndarray:
+        """(N, 2) tracking pixels of keyframe kf -> (N,) learned depth (NaN where unknown)."""
+        d = self._depth.get(kf)
+        if d is None:
+            return np.full(len(pts), np.nan)
+        grey_h, grey_w = self._track_size
+        h, w = d.shape
+        u = np.clip(np.round((pts[:, 0] + 0.5) * w / grey_w - 0.5).astype(int), 0, w - 1)
+        v = np.clip(np.round((pts[:, 1] + 0.5) * h / grey_h - 0.5).astype(int), 0, h - 1)
+        return d[v, u].astype(np.float64)
+
+    def run_round(self, start: PinholeCamera, depth_fn: DepthBatch, free: tuple[str, ...] = PARAMS
+                  ) -> Evidence | str:
+        """Track what arrived, solve the window from `start` (image size; the warm start is the previous solve
+        unless None or of another size), and weigh the evidence. -> Evidence, or a one-line reason to hold."""
+        t0 = time.perf_counter()
+        if not self._pending and not self.tracker.frames:
+            return "no keyframes with a tracking image"
+        if self._pending:
+            self._track_size = self._pending[-1].grey.shape[:2]
+        grey_h, grey_w = self._track_size
+        if self.bundle is None or (self.bundle.camera.width, self.bundle.camera.height) != (grey_w, grey_h):
+            self.bundle = WindowBundle(start.scaled(grey_w, grey_h), self.config)
+        new = self._ingest(depth_fn)
+        train = {f.kf for f in self.tracker.frames if not self.is_held(f.kf)}
+        res = self.bundle.solve(self.tracker, self._depth_at, train, free)
+        ms = 1000.0 * (time.perf_counter() - t0) / max(new, 1)
+        self.keyframe_ms.append(ms)
+        del self.keyframe_ms[:-1000]
+        if not res.ok:
+            self.bundle.camera = start.scaled(grey_w, grey_h)    # a failed solve is no warm start
+            return res.reason
+        return self._evidence(res, start, ms)
+
+    def _evidence(self, res: WindowResult, start: PinholeCamera, ms: float) -> Evidence:
+        W, H = start.width, start.height
+        cand = res.camera.scaled(W, H)
+        sx, sy = W / res.camera.width, H / res.camera.height
+        k = self.sigma_inflation
+        sigma = {"fx": k * res.sigma["fx"] * sx, "fy": k * res.sigma["fy"] * sy, "cx": k * res.sigma["cx"] * sx,
+                 "cy": k * res.sigma["cy"] * sy}
+        yaw, pitch = res.rotation_range_deg["yaw"], res.rotation_range_deg["pitch"]
+        # Yaw observes fx and cx, pitch fy and cy; one tied focal is observed by either. cy from yaw alone comes
+        # only through second-order terms, and measured on synthetic turns (1.4 deg of pitch) it ran 5-18 px off
+        # with a 1.4 px sigma: so the principal point needs rotation about its own axis.
+        need = {"fx": (max(yaw, pitch) if self.aspect_tie else yaw), "fy": (max(yaw, pitch) if self.aspect_tie
+                else pitch), "cx": yaw, "cy": pitch}
+        observed, why = {}, {}
+        for n in PARAMS:
+            rel = sigma[n] / (cand.fx if n == "fx" else cand.fy) if n in ("fx", "fy") else None
+            if need[n] < self.min_rotation_deg:
+                observed[n], why[n] = False, f"{need[n]:.1f} deg of rotation < {self.min_rotation_deg:g}"
+            elif rel is not None and not rel <= self.max_sigma_focal:
+                observed[n], why[n] = False, f"1-sigma {100 * rel:.2f} % > {100 * self.max_sigma_focal:.2f} %"
+            elif rel is None and not sigma[n] <= self.max_sigma_px:
+                observed[n], why[n] = False, f"1-sigma {sigma[n]:.2f} px > {self.max_sigma_px:g} px"
+            else:
+                observed[n] = True
+        if self.aspect_tie:                     # one focal: fx and fy move together or not at all
+            both = observed["fx"] and observed["fy"]
+            observed["fx"] = observed["fy"] = both
+        exc = {"yaw": yaw, "pitch": pitch, "yaw_rate": res.rotation_rate_deg["yaw"],
+               "pitch_rate": res.rotation_rate_deg["pitch"]}
+        return Evidence(res, cand, sigma, observed, why, exc, ms)
+
+    def held_out_cost(self, camera: PinholeCamera) -> float:
+        """The gate's A/B score of `camera` (any size): robust reprojection cost on the held-out keyframes."""
+        if self.bundle is None:
+            return math.nan
+        w, h = self.bundle.camera.width, self.bundle.camera.height
+        held = {f.kf for f in self.tracker.frames if self.is_held(f.kf)}
+        return self.bundle.held_out_cost(self.tracker, camera.scaled(w, h), held)

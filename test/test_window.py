@@ -1,0 +1,186 @@
+"""The window estimator (estimator: window): long corner tracks (core/calib/tracks.py), the GTSAM window bundle
+adjustment (core/calib/window_ba.py) and its evidence for the gate (core/calib/window_estimator.py).
+
+One real case of each: exact tracks give back the true K; a patch that moves on its own is rejected by the
+epipolar check; a replay of synthetic turns improves a 15 % wrong nominal and never publishes a parameter worse
+than the nominal; straight driving and the shared real KITTI frames publish nothing worse than the nominal;
+frames without texture hold with a reason. Broad sweeps (seeds, starts, sizes) are in bench/, not here."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+from conftest import REPO, run_cli
+from selfcal_ros.core.calib.tracks import FrameTracks, WindowTracker
+from selfcal_ros.core.calib.window_ba import WindowBundle, WindowConfig
+from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.data.synthetic import generate
+
+
+@pytest.fixture(scope="module")
+def turns():
+    return generate("turns", 30, 0, 640, 192)
+
+
+def _exact_tracks(seq, noise_px: float, rng: np.random.Generator) -> WindowTracker:
+    """Corners of every 5th frame back-projected with the true depth and projected through the true poses: tracks
+    with no tracker error (plus `noise_px` of Gaussian noise), each kept for at most 15 frames."""
+    K, (H, W) = seq.K, seq.images.shape[1:3]
+    X, born = [], []
+    for i in range(0, len(seq.images), 5):
+        c = cv2.goodFeaturesToTrack(cv2.cvtColor(seq.images[i], cv2.COLOR_RGB2GRAY), 300, 0.005, 10).reshape(-1, 2)
+        d = seq.depth[i][np.round(c[:, 1]).astype(int), np.round(c[:, 0]).astype(int)]
+        rays = (np.linalg.inv(K) @ np.c_[c, np.ones(len(c))].T).T * d[:, None]
+        T = seq.poses[i]
+        X.append(((T[:3, :3] @ rays.T).T + T[:3, 3])[d < 200])
+        born += [i] * int((d < 200).sum())
+    X, born = np.concatenate(X), np.array(born)
+    tr = WindowTracker(window=64)
+    for i, T in enumerate(seq.poses):
+        pc = (T[:3, :3].T @ (X - T[:3, 3]).T).T
+        q = (K @ pc.T).T
+        uv = q[:, :2] / q[:, 2:3]
+        vis = ((pc[:, 2] > 0.5) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+               & (born <= i) & (born > i - 15))
+        uv = uv[vis] + rng.normal(0.0, noise_px, (int(vis.sum()), 2))
+        tr.frames.append(FrameTracks(i, 0.1 * i, np.nonzero(vis)[0].astype(np.int64), uv.astype(np.float32)))
+    return tr
+
+
+def test_exact_tracks_give_back_the_true_K_from_a_15_percent_wrong_start(turns):
+    """The solver, its gauge and the learned-depth prior (here the true depth, 1.3x too far) add no bias: from
+    fx +15 %, cx -12 px, cy +4 px, three warm-started rounds on exact tracks end at the truth."""
+    seq = turns
+    K = seq.K
+    truth = PinholeCamera(640, 192, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+    start = PinholeCamera(640, 192, 1.15 * K[0, 0], 1.15 * K[1, 1], K[0, 2] - 12, K[1, 2] + 4)
+    tr = _exact_tracks(seq, 0.0, np.random.default_rng(0))
+
+    def depth_at(kf: int, pts: np.ndarray) -> np.ndarray:
+        u = np.clip(np.round(pts[:, 0]).astype(int), 0, 639)
+        v = np.clip(np.round(pts[:, 1]).astype(int), 0, 191)
+        return 1.3 * seq.depth[kf][v, u]
+
+    ba = WindowBundle(start, WindowConfig(iterations=100))
+    for _ in range(3):
+        r = ba.solve(tr, depth_at, {f.kf for f in tr.frames})
+        assert r.ok, r.reason
+    c = r.camera
+    assert abs(c.fx / truth.fx - 1) < 0.003, c
+    assert abs(c.cx - truth.cx) < 1.0 and abs(c.cy - truth.cy) < 1.0, c
+    assert r.rotation_range_deg["yaw"] > 5.0        # the turn is seen across the window
+    assert all(np.isfinite(v) and v > 0 for v in r.sigma.values())
+
+
+def test_a_patch_that_moves_on_its_own_is_rejected(turns):
+    """Two frames of a turn, with a textured 120x80 patch pasted 8 px further right and down in the second: the
+    static tracks survive, and the epipolar RANSAC rejects the mover's. (A mover sliding along its epipolar lines
+    passes this check; the bundle's residual test after each solve is what rejects those.)"""
+    a, b = (cv2.cvtColor(turns.images[i], cv2.COLOR_RGB2GRAY) for i in (10, 11))
+    patch = np.random.default_rng(1).integers(0, 255, (80, 120)).astype(np.uint8)
+    patch = cv2.GaussianBlur(patch, (5, 5), 1.5)
+    a, b = a.copy(), b.copy()
+    a[60:140, 100:220] = patch
+    b[68:148, 108:228] = patch
+    tr = WindowTracker()
+    first = tr.add(0, 0.0, a)
+    second = tr.add(1, 0.1, b)
+    inside = (first.pts[:, 0] > 104) & (first.pts[:, 0] < 216) & (first.pts[:, 1] > 64) & (first.pts[:, 1] < 136)
+    mover = set(first.ids[inside].tolist())
+    static = set(first.ids[~inside].tolist())
+    assert len(mover) >= 10
+    kept = set(second.ids.tolist())
+    assert len(mover & kept) <= 0.1 * len(mover), "most mover tracks must be rejected"
+    assert len(static & kept) >= 0.6 * len(static), "static tracks must survive"
+    assert mover & tr.rejected
+
+
+def _params(tmp: Path, base: str = "synthetic.yaml") -> Path:
+    doc = yaml.safe_load((REPO / "launch_configs" / base).read_text())
+    doc["recalibrator"]["ros__parameters"]["estimator"] = "window"
+    out = tmp / "window.yaml"
+    out.write_text(yaml.safe_dump(doc))
+    return out
+
+
+def _replay(bag: Path, tmp: Path, params: Path) -> dict:
+    report = tmp / "r.json"
+    out = run_cli("replay", str(bag), "--report", str(report), "-q", "--device", "cpu", "--params", str(params),
+                  timeout=600)
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
+    return json.loads(report.read_text())
+
+
+def _never_worse(r: dict) -> None:
+    """No published K has a parameter further from the truth than the nominal's (0.05 px / 0.05 % slack)."""
+    truth, nominal = r["truth"], r["initial"]
+    for p in r["published"]:
+        for n in ("fx", "fy"):
+            assert abs(p[n] / truth[n] - 1) <= abs(nominal[n] / truth[n] - 1) + 5e-4, (n, p)
+        for n in ("cx", "cy"):
+            assert abs(p[n] - truth[n]) <= abs(nominal[n] - truth[n]) + 0.05, (n, p)
+
+
+def test_replay_turns_improves_a_15_percent_wrong_nominal_and_never_publishes_worse(tmp_path):
+    """Seed 0, 60 frames, 640x192, the bundled model's depth as the prior. Measured: fx -2.93 %, cx -0.21 px, cy
+    held at the nominal's +2.66 px (1.4 deg of pitch does not observe it), 23 s."""
+    bag = tmp_path / "t.mcap"
+    out = run_cli("synth", str(bag), "--motion", "turns", "--frames", "60", "--nominal-error", "0.15")
+    assert out.returncode == 0, out.stderr
+    r = _replay(bag, tmp_path, _params(tmp_path))
+    assert any(g["accepted"] for g in r["gate"])
+    e = r["error"]
+    assert abs(e["fx_pct"]) < 5.0 and abs(e["cx_px"]) < 3.0, r["final"]
+    _never_worse(r)
+    assert all(g["reason"] for g in r["gate"])
+
+
+def test_replay_straight_moves_nothing(tmp_path):
+    bag = tmp_path / "s.mcap"
+    out = run_cli("synth", str(bag), "--motion", "straight", "--frames", "30", "--nominal-error", "0.15")
+    assert out.returncode == 0, out.stderr
+    r = _replay(bag, tmp_path, _params(tmp_path))
+    assert not any(g["accepted"] for g in r["gate"])
+    assert r["final"] == pytest.approx(r["initial"])
+    assert any("not observable" in g["reason"] for g in r["gate"])
+
+
+def test_replay_shared_kitti_frames_from_10_percent_never_publishes_worse(tmp_path, kitti_drive):
+    """78 real frames with little rotation: the window holds (measured: the solve is indeterminate there, its
+    marginal sigma infinite), or what it publishes is closer to the truth in every parameter."""
+    bag = tmp_path / "k.mcap"
+    out = run_cli("kitti2bag", str(kitti_drive), str(bag), "--nominal-error", "0.1")
+    assert out.returncode == 0, out.stderr
+    r = _replay(bag, tmp_path, _params(tmp_path, "kitti.yaml"))
+    assert abs(r["initial_error"]["fx_pct"]) == pytest.approx(10.0, abs=0.01)
+    _never_worse(r)
+    assert all(g["reason"] for g in r["gate"])
+
+
+def test_frames_without_trackable_texture_hold_with_a_reason():
+    """Tracks that all die (a fresh noise image every frame) give a hold with a reason, no exception, and the
+    published K stays."""
+    import torch
+
+    from selfcal_ros.core.calibrator import CalibratorConfig, OnlineCalibrator
+    from selfcal_ros.core.model import ModelConfig, SelfCalModel
+
+    torch.manual_seed(0)
+    nominal = PinholeCamera(320, 96, 250.0, 250.0, 160.0, 48.0)
+    cal = OnlineCalibrator(SelfCalModel(ModelConfig(width=160, height=64)), nominal,
+                           CalibratorConfig(net_width=160, net_height=64, estimator="window"))
+    rng = np.random.default_rng(0)
+    reasons = []
+    for i in range(16):
+        cal.add_frame(0.1 * i, rng.integers(0, 255, (96, 320, 3)).astype(np.uint8))
+        if cal.ready():
+            est = cal.run_round()
+            reasons.append(est.reason)
+            assert not est.accepted
+    assert reasons and all(r.startswith("hold:") for r in reasons), reasons
+    assert cal.published == nominal
