@@ -59,7 +59,6 @@ class WindowTracker:
 
     def add(self, kf: int, stamp: float, grey: np.ndarray, mask: np.ndarray | None = None) -> FrameTracks:
         """grey (h, w) uint8 at the tracking size; mask (h, w) bool/uint8 where corners may be (a lens circle)."""
-        cfg = self.config
         ids = np.zeros(0, np.int64)
         pts = np.zeros((0, 2), np.float32)
         prev = self.frames[-1] if self.frames else None
