@@ -13,6 +13,9 @@ recalibrator:
     net_height: 192
     calibration_file: ""
     estimator: auto
+    window_keyframes: 64
+    min_window_rotation_deg: 5.0
+    max_sigma_px: 4.0
     ba_shape: false
     track_max_width: 1280
     ba_prior_weight: 0.01

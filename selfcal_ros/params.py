@@ -35,12 +35,17 @@ PARAMS: tuple[ParamSpec, ...] = (
               "height", 0, 1024, read_only=True, step=32),
     ParamSpec("calibration_file", "", "camera_info YAML where accepted calibrations are persisted; empty = "
               "$HOME/.ros/selfcal_ros/<camera_name>.yaml"),
-    ParamSpec("estimator", "auto", "How a round estimates K: bundle (sparse bundle adjustment of corners tracked "
-              "through each triplet, free poses and corner depths, the learned depth as prior), photometric (the "
-              "IntrinsicNet fine-tuned on the photometric loss), window (pinhole, opt-in: corner tracks kept across "
-              "the keyframe window, a GTSAM bundle adjustment with one shared calibration, a geometric A/B gate); "
-              "auto = bundle",
+    ParamSpec("estimator", "auto", "How a round estimates K: window (pinhole: corner tracks kept across the "
+              "keyframe window, a GTSAM bundle adjustment with one shared calibration, a geometric A/B gate), "
+              "bundle (sparse bundle adjustment of corners tracked through each triplet, free poses and corner "
+              "depths, the learned depth as prior), photometric (the IntrinsicNet fine-tuned on the photometric "
+              "loss); auto = window for pinhole, bundle for a fisheye",
               choices=("auto", "bundle", "photometric", "window"), read_only=True),
+    ParamSpec("window_keyframes", 64, "Window estimator: keyframes in the sliding window", 8, 1000, read_only=True),
+    ParamSpec("min_window_rotation_deg", 5.0, "Window estimator: rotation range about an axis across the window "
+              "before the parameters it excites may change (yaw: fx, cx; pitch: fy, cy)", 0.0, 180.0),
+    ParamSpec("max_sigma_px", 4.0, "Window estimator: largest 1-sigma (image pixels, inflated) of a cx / cy that "
+              "may change", 0.01, 1000.0),
     ParamSpec("ba_shape", False, "Bundle estimator, fisheye: also learn the shape parameters (alpha, beta, xi); "
               "off = they keep the published values (fx and the shape trade, see the README)"),
     ParamSpec("track_max_width", 1280, "Bundle estimator: corners are tracked at the image size, downscaled to at "

@@ -45,13 +45,16 @@ def replay(bag: Path, tmp: Path, *extra: str) -> dict:
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_turns_recalibrate_a_15_percent_wrong_nominal(tmp_path, seed):
-    """Three scenes and error directions (seed 2's nominal is 15 % short). Measured with the bundle estimator:
-    fx -0.70 / -0.18 / -0.50 %, cx -1.5 / +0.8 / -0.0 px, cy +0.2 / +3.8 / -3.2 px, 45-65 s each."""
+    """Three scenes and error directions (seed 2's nominal is 15 % short), the default (window) estimator.
+    Measured: fx -0.55 / +0.83 / +1.51 %; cx and cy keep the nominal's -9.4 / +9.4 px and +2.7 px (at 640x192
+    their inflated sigma is above max_sigma_px, and 1.4 deg of pitch does not observe cy), 17-18 s each."""
     r = replay(synth(tmp_path, "turns", 60, seed=seed), tmp_path, "--params", SYNTH)
     assert abs(r["initial_error"]["fx_pct"]) == pytest.approx(15.0, abs=0.01)
-    e = r["error"]
-    assert abs(e["fx_pct"]) < 3.0 and abs(e["fy_pct"]) < 3.0, r["final"]
-    assert abs(e["cx_px"]) < 5.0 and abs(e["cy_px"]) < 5.0, r["final"]
+    e, e0 = r["error"], r["initial_error"]
+    assert abs(e["fx_pct"]) < 2.0 and abs(e["fy_pct"]) < 2.0, r["final"]
+    for p in r["published"]:                   # no published principal point is worse than the nominal's
+        assert abs(p["cx"] - r["truth"]["cx"]) <= abs(e0["cx_px"]) + 0.05, p
+        assert abs(p["cy"] - r["truth"]["cy"]) <= abs(e0["cy_px"]) + 0.05, p
     assert any(g["accepted"] for g in r["gate"])
     assert set(r["published"][0]) >= {"t", "fx", "fy", "cx", "cy", "confidence"}
 

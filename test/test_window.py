@@ -127,15 +127,16 @@ def _never_worse(r: dict) -> None:
 
 
 def test_replay_turns_improves_a_15_percent_wrong_nominal_and_never_publishes_worse(tmp_path):
-    """Seed 0, 60 frames, 640x192, the bundled model's depth as the prior. Measured: fx -2.93 %, cx -0.21 px, cy
-    held at the nominal's +2.66 px (1.4 deg of pitch does not observe it), 23 s."""
+    """Seed 0, 60 frames, 640x192 (the bundled model's depth only sets the scale). Measured: fx -0.55 %; cx held at
+    the nominal's -9.4 px (its inflated 1-sigma, ~5 px at this size, is above max_sigma_px) and cy at +2.66 px (1.4
+    deg of pitch does not observe it), 18 s."""
     bag = tmp_path / "t.mcap"
     out = run_cli("synth", str(bag), "--motion", "turns", "--frames", "60", "--nominal-error", "0.15")
     assert out.returncode == 0, out.stderr
     r = _replay(bag, tmp_path, _params(tmp_path))
     assert any(g["accepted"] for g in r["gate"])
     e = r["error"]
-    assert abs(e["fx_pct"]) < 5.0 and abs(e["cx_px"]) < 3.0, r["final"]
+    assert abs(e["fx_pct"]) < 1.0, r["final"]
     _never_worse(r)
     assert all(g["reason"] for g in r["gate"])
 

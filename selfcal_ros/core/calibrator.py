@@ -55,9 +55,9 @@ class CalibratorConfig:
     # and then crawl back along that flat valley (measured, true depth and pose, DS 256x192: fx 3.3 % off after
     # 132 steps at 1x, 0.8 % at 0.1x). The shape is a property of the lens design, the nominal's is usually close.
     lr_shape_scale: float = 0.1
-    # bundle: three-view bundle adjustment per triplet (core/bundle.py); window: GTSAM bundle adjustment of tracks
-    # kept across the keyframe window (core/calib/, pinhole only; opt-in until it holds up on real video, see
-    # bench/NOTES.md "Session 4"); photometric: the IntrinsicNet on the photometric loss; auto: bundle.
+    # window: GTSAM bundle adjustment of tracks kept across the keyframe window (core/calib/, pinhole only);
+    # bundle: three-view bundle adjustment per triplet (core/bundle.py; the fisheye path until the window takes a
+    # Camera); photometric: the IntrinsicNet on the photometric loss; auto: window for pinhole, bundle for fisheye.
     estimator: str = "auto"
     window_keyframes: int = 64          # window estimator: keyframes in the sliding window
     min_window_rotation_deg: float = 5.0   # window estimator: rotation range about an axis before it observes K
@@ -216,7 +216,7 @@ class OnlineCalibrator:
         for cam in (nominal, start):
             self._check_camera(cam)
         self.nominal = nominal
-        self.estimator = "bundle" if cfg.estimator == "auto" else cfg.estimator
+        self.estimator = (("bundle" if self.fisheye else "window") if cfg.estimator == "auto" else cfg.estimator)
         if self.estimator not in ("window", "bundle", "photometric"):
             raise UserError(f"estimator must be auto, window, bundle or photometric, got {cfg.estimator!r}")
         if self.estimator == "window" and self.fisheye:
@@ -323,6 +323,9 @@ class OnlineCalibrator:
                                               **cfg_vals, "gate": gate})
             self.gate.config = gate
             self.selector.min_motion_px = self.config.min_keyframe_motion_px
+            self.window.min_rotation_deg = self.config.min_window_rotation_deg
+            self.window.max_sigma_px = self.config.max_sigma_px
+            self.window.max_sigma_focal = gate.max_uncertainty
             self.buffer.capacity, self.buffer.max_gap_s = self.config.buffer_size, self.config.max_time_gap_s
             self.optimizer.param_groups[0]["lr"] = self.config.lr_intrinsics
             self.optimizer.param_groups[1]["lr"] = self.config.lr_pose

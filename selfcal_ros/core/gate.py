@@ -36,7 +36,7 @@ class GateConfig:
     aspect_tie: bool = True           # fy follows fx, so fy is observable whenever fx is
     min_change: float = 0.001         # proposals closer than this (relative to fx) to the published K are held
     max_uncertainty: float = 0.02     # largest 1-sigma of a changed parameter, relative to fx, where one is estimated
-    min_change_sigmas: float = 2.0    # with per-parameter sigmas: a parameter moves only this many sigmas away
+    min_change_sigmas: float = 1.0    # with per-parameter sigmas: a parameter moves only this many sigmas away
 
 
 class HoldReason(str, Enum):

@@ -36,6 +36,10 @@ class TrackerConfig:
     fb_px: float = 1.0              # forward-backward round trip allowed, tracking pixels
     ransac_px: float = 1.0          # epipolar distance of an inlier, tracking pixels
     min_pair_tracks: int = 20       # below this a pair has no usable geometry: the tracks are restarted
+    # A track older than this many keyframes continues under a new id (a new landmark from where it is now):
+    # chained LK drifts a little per pair and the drift adds up along a track (measured on synthetic turns,
+    # 640x192: median 0.5 px off the true projection after one pair, 1.5 px after 4, 2.8 px after 8). 0 = no limit.
+    max_track_age: int = 8
 
 
 @dataclass
@@ -50,12 +54,15 @@ class WindowTracker:
     rejected: set[int] = field(default_factory=set)
     _next_id: int = 0
     _prev_grey: np.ndarray | None = None
-    lost_all: int = 0               # keyframes where no track survived from the previous one
+    _born: dict[int, int] = field(default_factory=dict)      # track -> serial number of the keyframe it began in
+    _serial: int = 0                                          # keyframes added since the start
+    lost_all: int = 0               # keyframes where no track survived from the previous one (window restarted)
 
     def reset(self) -> None:
         self.frames.clear()
         self.rejected.clear()
         self._prev_grey = None
+        self._born.clear()
 
     def add(self, kf: int, stamp: float, grey: np.ndarray, mask: np.ndarray | None = None) -> FrameTracks:
         """grey (h, w) uint8 at the tracking size; mask (h, w) bool/uint8 where corners may be (a lens circle)."""
@@ -64,14 +71,23 @@ class WindowTracker:
         prev = self.frames[-1] if self.frames else None
         if prev is not None and self._prev_grey is not None and self._prev_grey.shape == grey.shape and len(prev.ids):
             ids, pts = self._follow(prev, grey)
-            if len(ids) == 0:
+            if len(ids) == 0:           # a cut, a cover, a bump too large to follow: the window restarts here
                 self.lost_all += 1
+                self.frames.clear()
+            elif self.config.max_track_age > 0:
+                ids = self._renew_old(ids)
+        n_old = len(ids)
         pts, ids = self._replenish(grey, pts, ids, mask)
+        for t in ids[n_old:].tolist():
+            self._born[t] = self._serial
+        self._serial += 1
         ft = FrameTracks(kf, stamp, ids, pts)
         self.frames.append(ft)
         self._prev_grey = grey
         while len(self.frames) > self.window:
             self.frames.pop(0)
+        if len(self._born) > 20 * self.config.max_corners:     # forget the births of dead tracks
+            self._born = {t: b for t, b in self._born.items() if t in set(ids.tolist())}
         if len(self.rejected) > 50_000:     # ids only grow: forget rejections older than the window
             alive = {int(i) for f in self.frames for i in f.ids}
             self.rejected &= alive
@@ -102,6 +118,20 @@ class WindowTracker:
                 ids, b = ids[~bad], b[~bad]
         keep = np.array([int(i) not in self.rejected for i in ids], bool)
         return ids[keep], b[keep].astype(np.float32)
+
+    def _renew_old(self, ids: np.ndarray) -> np.ndarray:
+        """Track ids (N,) -> the same, with tracks older than max_track_age given new ids (born now)."""
+        old = np.array([self._serial - self._born.get(int(t), self._serial) >= self.config.max_track_age
+                        for t in ids.tolist()], bool)
+        if not old.any():
+            return ids
+        ids = ids.copy()
+        new = np.arange(self._next_id, self._next_id + int(old.sum()), dtype=np.int64)
+        self._next_id += len(new)
+        ids[old] = new
+        for t in new.tolist():
+            self._born[t] = self._serial
+        return ids
 
     def _replenish(self, grey: np.ndarray, pts: np.ndarray, ids: np.ndarray, mask: np.ndarray | None
                    ) -> tuple[np.ndarray, np.ndarray]:

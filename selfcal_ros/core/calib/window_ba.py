@@ -3,12 +3,13 @@
 Each round re-solves the window the tracker holds (its newest `window` keyframes), warm-started from the previous
 round's poses, points and K, with GTSAM's Levenberg-Marquardt:
 - GeneralSFMFactor2Cal3_S2 per observation (pose, landmark, calibration), Huber-robust at `huber_px`;
-- the gauge: the window's first training pose is held by a tight prior; the scale comes from weak priors that put
-  each landmark near the learned depth of its first observation (sigma `depth_prior_rel` x depth);
+- the gauge: the window's first training pose is held by a tight prior, and the scale by one factor on its
+  distance to the farthest keyframe (optionally, weak priors put each landmark near its learned depth instead);
 - skew held at 0 by a prior; with the aspect tie, fy = aspect x fx by a stiff custom factor (one focal);
 - the calibration's marginal covariance, scaled by the a-posteriori variance factor, is the round's 1-sigma.
-New keyframes start from RANSAC PnP on the landmarks already placed (the learned depth gives them a metric
-start), new landmarks from the learned depth at their first observation. Keyframes and tracks that leave the
+New keyframes start from RANSAC PnP on the triangulated landmarks, else from the essential matrix with the
+previous keyframe; tracks become landmarks once they have the parallax to be triangulated (depth-free: see
+`_place`). Keyframes and tracks that leave the
 window are dropped (a bounded window, so the work per keyframe is bounded). `held_out_cost` is the gate's
 geometric A/B: the held-out keyframes' poses and landmarks re-fitted with K fixed at a given camera.
 """
@@ -23,7 +24,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import K as KEY_K, L, X
 
-from selfcal_ros.core.calib.tracks import WindowTracker
+from selfcal_ros.core.calib.tracks import FrameTracks, WindowTracker
 from selfcal_ros.core.camera import PinholeCamera
 
 DepthAt = Callable[[int, np.ndarray], np.ndarray]   # (keyframe, (N, 2) tracking pixels) -> (N,) depth, NaN unknown
@@ -35,11 +36,15 @@ class WindowConfig:
     huber_px: float = 1.0
     iterations: int = 20
     ab_iterations: int = 20
-    depth_prior_rel: float = 0.5     # landmark prior sigma relative to its learned depth (weak: scale, not shape)
+    # Landmark prior sigma relative to its learned depth; 0 = none (the default: the scale is held by one distance
+    # factor instead, so a depth net that is wrong on these roads cannot bend the geometry).
+    depth_prior_rel: float = 0.0
+    vague_prior_rel: float = 10.0    # without depth priors: each landmark's prior sigma relative to its range
+    min_parallax_deg: float = 1.0    # a track is triangulated once its rays are this far apart
+    min_pnp_inliers: int = 30        # a new keyframe's PnP start needs this many triangulated landmarks
     min_obs: int = 3                 # observations of a landmark in the solved keyframes
     outlier_px: float = 4.0          # a track with a residual above this after a solve is rejected
     aspect_tie: bool = True
-    default_depth_m: float = 10.0    # a landmark whose learned depth is unusable starts here (no depth prior)
 
 
 @dataclass
@@ -73,6 +78,19 @@ def _aspect_factor(aspect: float, sigma: float) -> gtsam.CustomFactor:
             H[0] = np.array([[1.0, -aspect, 0.0, 0.0, 0.0]])
         return np.array([c.fx() - aspect * c.fy()])
     return gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(1, sigma), [KEY_K(0)], err)
+
+
+def _distance_factor(anchor: int, other: int, origin: np.ndarray, length: float, sigma: float) -> gtsam.CustomFactor:
+    """|t_other - origin| = length: the window's scale gauge (the anchor pose, at `origin`, is held by a prior).
+    Pose3's tangent is (rotation, body-frame translation), so d t / d xi_t = R."""
+    def err(_f: gtsam.CustomFactor, v: gtsam.Values, H: list | None) -> np.ndarray:
+        pose = v.atPose3(X(other))
+        diff = np.asarray(pose.translation()) - origin
+        n = float(np.linalg.norm(diff))
+        if H is not None:
+            H[0] = np.r_[np.zeros(3), (diff / max(n, 1e-12)) @ pose.rotation().matrix()].reshape(1, 6)
+        return np.array([n - length])
+    return gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(1, sigma), [X(other)], err)
 
 
 def rotation_stats(poses: list[np.ndarray]) -> tuple[dict[str, float], dict[str, float]]:
@@ -109,9 +127,13 @@ class WindowBundle:
 
     # -- initialisation of what the window has not seen yet ---------------------------------------------------
     def _place(self, tracker: WindowTracker, depth_at: DepthAt) -> None:
-        """Poses for new keyframes (PnP on placed landmarks), points for new tracks (learned depth)."""
+        """Poses for new keyframes, points for tracks that now have the parallax to be triangulated.
+
+        Depth-free on purpose: a depth net that has never seen the vehicle's roads put PnP starts tens of degrees
+        off on real KITTI frames (measured, session 4). A new keyframe's pose comes from RANSAC PnP on triangulated
+        landmarks, else from the essential matrix with the previous keyframe (scaled by the previous step); the
+        learned depth only sets the metric scale of the window's first pair."""
         K = self.camera.K
-        Kinv = np.linalg.inv(K)
         alive_kf = {f.kf for f in tracker.frames}
         alive_ids = {int(i) for f in tracker.frames for i in f.ids}
         for kf in [k for k in self.poses if k not in alive_kf]:
@@ -119,27 +141,111 @@ class WindowBundle:
         for tid in [t for t in self.points if t not in alive_ids or t in tracker.rejected]:
             self.points.pop(tid, None)
             self.priors.pop(tid, None)
-        last = None
+        prev = None
         for f in tracker.frames:
             if f.kf not in self.poses:
-                self.poses[f.kf] = self._pnp(f.ids, f.pts, K) if last is not None else np.eye(4)
-                if self.poses[f.kf] is None:
-                    self.poses[f.kf] = last.copy()
-            last = self.poses[f.kf]
-            new = [j for j, t in enumerate(f.ids.tolist()) if t not in self.points and t not in tracker.rejected]
-            if not new:
+                T = None if prev is None else self._pnp(f.ids, f.pts, K, self.config.min_pnp_inliers)
+                if T is None and prev is not None:
+                    T = self._essential(prev, f, K, depth_at, tracker.rejected)
+                self.poses[f.kf] = T if T is not None else (np.eye(4) if prev is None else self.poses[prev.kf].copy())
+            prev = f
+        self._triangulate(tracker, depth_at)
+
+    def _essential(self, a: FrameTracks, b: FrameTracks, K: np.ndarray, depth_at: DepthAt, rejected: set[int]
+                   ) -> np.ndarray | None:
+        """T_world_cam of keyframe b from the essential matrix with keyframe a (posed), or None. The baseline is
+        the previous step's length; for the window's first pair, the median ratio of learned depth to the
+        triangulated depth (1 m when the net gives nothing usable)."""
+        ia = {int(t): j for j, t in enumerate(a.ids.tolist()) if int(t) not in rejected}
+        pairs = [(ia[int(t)], j) for j, t in enumerate(b.ids.tolist()) if int(t) in ia]
+        if len(pairs) < 20:
+            return None
+        pa = a.pts[[p for p, _ in pairs]].astype(np.float64)
+        pb = b.pts[[q for _, q in pairs]].astype(np.float64)
+        if np.median(np.linalg.norm(pb - pa, axis=1)) < 0.5:
+            return None
+        E, inl = cv2.findEssentialMat(pa, pb, K, cv2.RANSAC, 0.999, 1.0)
+        if E is None or E.shape != (3, 3):
+            return None
+        n, R, t, inl = cv2.recoverPose(E, pa, pb, K, mask=inl)
+        if n < 15:
+            return None
+        T_ab = np.eye(4)                                  # x_b = R x_a + t: camera a -> camera b
+        T_ab[:3, :3], T_ab[:3, 3] = R, t.reshape(3)
+        Ta = self.poses[a.kf]
+        steps = sorted(self.poses)
+        before = [k for k in steps if k < a.kf]
+        if before:
+            scale = float(np.linalg.norm(Ta[:3, 3] - self.poses[before[-1]][:3, 3]))
+        else:
+            scale = self._depth_scale(pa[inl.reshape(-1) > 0], pb[inl.reshape(-1) > 0], K, T_ab, a.kf, depth_at)
+        T_ab[:3, 3] *= max(scale, 1e-6)
+        return Ta @ np.linalg.inv(T_ab)
+
+    @staticmethod
+    def _depth_scale(pa: np.ndarray, pb: np.ndarray, K: np.ndarray, T_ab: np.ndarray, kf: int, depth_at: DepthAt
+                     ) -> float:
+        """Metric length of a unit-baseline pair: median of learned depth / triangulated depth in camera a."""
+        P0 = K @ np.eye(3, 4)
+        P1 = K @ T_ab[:3]
+        X = cv2.triangulatePoints(P0, P1, pa.T, pb.T)
+        z = X[2] / X[3]
+        d = np.asarray(depth_at(kf, pa), np.float64)
+        ok = np.isfinite(d) & (d > 0.1) & (d < 500.0) & np.isfinite(z) & (z > 1e-3)
+        if ok.sum() < 10:
+            return 1.0
+        return float(np.clip(np.median(d[ok] / z[ok]), 1e-3, 1e3))
+
+    def _triangulate(self, tracker: WindowTracker, depth_at: DepthAt) -> None:
+        """Landmarks for the unplaced tracks whose rays, from their first posed observation to their latest, are at
+        least min_parallax_deg apart: linear triangulation over those two views, kept when in front of both and
+        within 2 px of both observations."""
+        cfg = self.config
+        K = self.camera.K
+        Kinv = np.linalg.inv(K)
+        first: dict[int, tuple[int, np.ndarray]] = {}
+        last: dict[int, tuple[int, np.ndarray]] = {}
+        for f in tracker.frames:
+            if f.kf not in self.poses:
                 continue
-            pts = f.pts[new].astype(np.float64)
-            d = np.asarray(depth_at(f.kf, pts), np.float64)
-            good = np.isfinite(d) & (d > 0.1) & (d < 500.0)
-            d_use = np.where(good, d, self.config.default_depth_m)
-            rays = (Kinv @ np.c_[pts, np.ones(len(pts))].T).T
-            T = self.poses[f.kf]
-            Xw = (T[:3, :3] @ (rays * d_use[:, None]).T).T + T[:3, 3]
-            for tid, x, g, dd in zip(f.ids[new].tolist(), Xw, good, d_use):
-                self.points[tid] = x
-                if g:
-                    self.priors[tid] = (f.kf, float(dd))
+            for t, p in zip(f.ids.tolist(), f.pts):
+                if t in self.points or t in tracker.rejected:
+                    continue
+                first.setdefault(t, (f.kf, p))
+                last[t] = (f.kf, p)
+        cand = [t for t in first if last[t][0] != first[t][0]]
+        if not cand:
+            return
+        cos_min = math.cos(math.radians(cfg.min_parallax_deg))
+        by_pair: dict[tuple[int, int], list[int]] = {}
+        for t in cand:
+            by_pair.setdefault((first[t][0], last[t][0]), []).append(t)
+        for (ka, kb), ts in by_pair.items():
+            Ta, Tb = self.poses[ka], self.poses[kb]
+            pa = np.array([first[t][1] for t in ts], np.float64)
+            pb = np.array([last[t][1] for t in ts], np.float64)
+            ra = (Ta[:3, :3] @ (Kinv @ np.c_[pa, np.ones(len(ts))].T)).T
+            rb = (Tb[:3, :3] @ (Kinv @ np.c_[pb, np.ones(len(ts))].T)).T
+            cos = np.sum(ra * rb, 1) / (np.linalg.norm(ra, axis=1) * np.linalg.norm(rb, axis=1))
+            sel = np.nonzero(cos < cos_min)[0]
+            if not len(sel):
+                continue
+            Pa = K @ np.linalg.inv(Ta)[:3]
+            Pb = K @ np.linalg.inv(Tb)[:3]
+            Xh = cv2.triangulatePoints(Pa, Pb, pa[sel].T, pb[sel].T)
+            X = (Xh[:3] / Xh[3]).T
+            for j, x in zip(sel, X):
+                ok = np.all(np.isfinite(x))
+                for T, p in ((Ta, pa[j]), (Tb, pb[j])):
+                    if not ok:
+                        break
+                    pc = T[:3, :3].T @ (x - T[:3, 3])
+                    ok = pc[2] > 1e-3 and float(np.hypot(*(K @ (pc / pc[2]))[:2] - p)) < 2.0
+                if ok:
+                    self.points[ts[j]] = x
+                    d = depth_at(ka, pa[j:j + 1])[0] if cfg.depth_prior_rel > 0 else math.nan
+                    if math.isfinite(d) and 0.1 < d < 500.0:
+                        self.priors[ts[j]] = (ka, float(d))
 
     def _pnp(self, ids: np.ndarray, pts: np.ndarray, K: np.ndarray, min_inliers: int = 12) -> np.ndarray | None:
         """T_world_cam from RANSAC PnP on the placed landmarks seen at these tracking pixels, or None."""
@@ -215,15 +321,25 @@ class WindowBundle:
             if x0 is not None:
                 graph.add(gtsam.PriorFactorPoint3(L(tid), gtsam.Point3(*x0), gtsam.noiseModel.Isotropic.Sigma(
                     3, cfg.depth_prior_rel * self.priors[tid][1])))
+            else:   # far points barely constrain their depth: a vague prior keeps the system (and marginals) definite
+                T = self.poses[frames_kf[lst[0][0]]]
+                r = float(np.linalg.norm(self.points[tid] - T[:3, 3]))
+                graph.add(gtsam.PriorFactorPoint3(L(tid), gtsam.Point3(*self.points[tid]),
+                                                  gtsam.noiseModel.Isotropic.Sigma(3, cfg.vague_prior_rel * max(r, 1e-3))))
         for kf in used_kf:
             values.insert(X(kf), gtsam.Pose3(self.poses[kf]))
         if anchor in used_kf:
             graph.add(gtsam.PriorFactorPose3(X(anchor), gtsam.Pose3(self.poses[anchor]),
-                                             gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)))
+                                             gtsam.noiseModel.Isotropic.Sigma(6, 1e-4)))
+            origin = self.poses[anchor][:3, 3]
+            far = max(used_kf, key=lambda k: float(np.linalg.norm(self.poses[k][:3, 3] - origin)))
+            length = float(np.linalg.norm(self.poses[far][:3, 3] - origin))
+            if cfg.depth_prior_rel <= 0 and length > 1e-6:
+                graph.add(_distance_factor(anchor, far, origin, length, 1e-2 * length))
         if K_free:
             values.insert(KEY_K(0), cal)
             graph.add(gtsam.PriorFactorCal3_S2(KEY_K(0), cal, gtsam.noiseModel.Diagonal.Sigmas(
-                np.array([1e4, 1e4, 1e-6, 1e4, 1e4]))))
+                np.array([1e4, 1e4, 1e-3, 1e4, 1e4]))))
             if cfg.aspect_tie:
                 graph.add(_aspect_factor(cal.fx() / cal.fy(), 1e-3))
         return graph, values, n_obs
@@ -301,9 +417,12 @@ class WindowBundle:
     def _sigma(self, graph: gtsam.NonlinearFactorGraph, result: gtsam.Values, var: float) -> dict[str, float]:
         """1-sigma of fx, fy, cx, cy (tracking px) from the marginal covariance x the variance factor; inf when the
         marginal cannot be computed (an indeterminate window)."""
+        # QR elimination down to K: Marginals' Cholesky declares ill-conditioned (not singular) windows
+        # indeterminate (measured: a 5012-dim window with smallest Hessian eigenvalue 0.016 failed).
         try:
-            cov = gtsam.Marginals(graph, result).marginalCovariance(KEY_K(0)) * max(var, 1e-12)
-        except RuntimeError:
+            info, _ = graph.linearize(result).marginal([KEY_K(0)], gtsam.EliminateQR).hessian()
+            cov = np.linalg.inv(info) * max(var, 1e-12)
+        except (RuntimeError, np.linalg.LinAlgError):    # singular: e.g. a window with no usable geometry
             return {n: math.inf for n in PARAMS}
         d = np.sqrt(np.maximum(np.diag(cov), 0.0))
         return {"fx": float(d[0]), "fy": float(d[1]), "cx": float(d[3]), "cy": float(d[4])}
@@ -314,31 +433,52 @@ class WindowBundle:
                             math.nan, ok=False, reason=reason)
 
     # -- the gate's geometric A/B --------------------------------------------------------------------------
-    def held_out_cost(self, tracker: WindowTracker, camera: PinholeCamera, held_kf: set[int]) -> float:
-        """Robust reprojection cost per observation of the held-out keyframes with K fixed at `camera` (tracking
-        size): their poses (PnP at that K) and the landmarks they see (>= 2 held-out observations) re-fitted by
-        ab_iterations LM iterations. NaN when there is nothing to compare on."""
+    def held_out_cost(self, tracker: WindowTracker, camera: PinholeCamera, held_kf: set[int], train_kf: set[int]
+                      ) -> float:
+        """Cross-validated reprojection cost of K = `camera` (tracking size): the training keyframes' poses and
+        landmarks are re-fitted with K fixed there (ab_iterations LM iterations, warm-started), then each held-out
+        keyframe gets its pose by PnP at that K on those landmarks, and its observations of them are scored with
+        the Huber cost (huber_px) per observation. The held-out keyframes never shape the structure they are
+        scored against; a re-fit of their own landmarks (two views, free points) could absorb a wrong K almost
+        entirely (measured: a 1 % against a 15 % wrong focal scored within 0.01 %). NaN when there is nothing to
+        compare on."""
         cfg = self.config
         frames_kf = [f.kf for f in tracker.frames]
-        obs = self._in_front(tracker.observations(held_kf, 2), frames_kf)
-        order = [k for k in frames_kf if k in held_kf and k in self.poses]
-        if len(order) < 2 or len(obs) < 10:
+        obs = self._in_front(tracker.observations(train_kf, cfg.min_obs), frames_kf)
+        train_order = [k for k in frames_kf if k in train_kf and k in self.poses]
+        held = [f for f in tracker.frames if f.kf in held_kf]
+        if len(train_order) < 3 or len(obs) < 20 or not held:
             return math.nan
-        saved = {k: self.poses[k] for k in order}
-        K = camera.K
-        by_kf = {f.kf: f for f in tracker.frames}
+        saved_poses, saved_points = dict(self.poses), dict(self.points)
         try:
-            for k in order:                          # a pose that suits this K, from the same landmarks
-                T = self._pnp(by_kf[k].ids, by_kf[k].pts, K)
-                if T is not None:
-                    self.poses[k] = T
-            graph, values, n_obs = self._graph(obs, frames_kf, False, order[0], _cal(camera))
+            graph, values, _ = self._graph(obs, frames_kf, False, train_order[0], _cal(camera))
             params = gtsam.LevenbergMarquardtParams()
             params.setMaxIterations(cfg.ab_iterations)
             result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
-            cost = float(graph.error(result)) / max(n_obs, 1)
+            pts = {tid: np.asarray(result.atPoint3(L(tid))) for tid in obs}
         except RuntimeError:
             return math.nan
         finally:
-            self.poses.update(saved)
-        return cost
+            self.poses, self.points = saved_poses, saved_points
+        K, h = camera.K, cfg.huber_px
+        total, n = 0.0, 0
+        for f in held:
+            sel = [j for j, t in enumerate(f.ids.tolist()) if t in pts]
+            if len(sel) < 12:
+                continue
+            obj = np.array([pts[int(f.ids[j])] for j in sel], np.float64)
+            img = f.pts[sel].astype(np.float64)
+            ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, None, iterationsCount=100, reprojectionError=4.0,
+                                                     confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
+            if not ok or inl is None or len(inl) < 12:
+                continue
+            inl = inl.reshape(-1)
+            ok, rvec, tvec = cv2.solvePnP(obj[inl], img[inl], K, None, rvec, tvec, True, cv2.SOLVEPNP_ITERATIVE)
+            pc = (cv2.Rodrigues(rvec)[0] @ obj.T + tvec.reshape(3, 1)).T
+            front = pc[:, 2] > 1e-6
+            q = (K @ pc[front].T).T
+            r = np.linalg.norm(q[:, :2] / q[:, 2:3] - img[front], axis=1)
+            behind = int((~front).sum())          # scored as an outlier residual
+            total += float(np.where(r <= h, 0.5 * r * r, h * (r - 0.5 * h)).sum()) + behind * h * (cfg.outlier_px - 0.5 * h)
+            n += len(r) + behind
+        return total / n if n else math.nan

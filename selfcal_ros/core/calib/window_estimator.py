@@ -46,10 +46,12 @@ class WindowEstimator:
     max_sigma_focal: float = 0.01        # 1-sigma of the focal relative to it
     max_sigma_px: float = 4.0            # 1-sigma of cx, cy in image pixels
     aspect_tie: bool = True
-    # The marginal sigma assumes unbiased tracks; measured on synthetic turns (640x192, 60 frames, 2 seeds) the
-    # error of fx was 2-4x its sigma and of cy up to 12x (KLT drift along the weak directions). Sigmas are
-    # reported this many times larger, so that the gate's "min_change_sigmas" means what it says.
-    sigma_inflation: float = 3.0
+    # The marginal sigma assumes unbiased tracks. Measured on synthetic turns (640x192, 60 frames, 15 % nominal,
+    # seeds 0-5 and 11, tracks renewed every 8 keyframes): |error| / sigma of fx at most 1.3, of cx up to 2.7 and
+    # of cy up to 3.4 (KLT drift along the weak directions). Sigmas are reported this many times larger, so that
+    # the gate's "min_change_sigmas" means what it says.
+    sigma_inflation_focal: float = 1.5
+    sigma_inflation: float = 3.0         # cx, cy
     config: WindowConfig = field(default_factory=WindowConfig)
     tracker: WindowTracker = field(init=False)
     bundle: WindowBundle | None = field(init=False, default=None)
@@ -118,6 +120,7 @@ class WindowEstimator:
         grey_h, grey_w = self._track_size
         if self.bundle is None or (self.bundle.camera.width, self.bundle.camera.height) != (grey_w, grey_h):
             self.bundle = WindowBundle(start.scaled(grey_w, grey_h), self.config)
+        lost = self.tracker.lost_all
         new = self._ingest(depth_fn)
         train = {f.kf for f in self.tracker.frames if not self.is_held(f.kf)}
         res = self.bundle.solve(self.tracker, self._depth_at, train, free)
@@ -126,6 +129,8 @@ class WindowEstimator:
         del self.keyframe_ms[:-1000]
         if not res.ok:
             self.bundle.camera = start.scaled(grey_w, grey_h)    # a failed solve is no warm start
+            if self.tracker.lost_all > lost:
+                return f"every track was lost, the window restarted at keyframe {self.tracker.frames[0].kf}; {res.reason}"
             return res.reason
         return self._evidence(res, start, ms)
 
@@ -133,8 +138,8 @@ class WindowEstimator:
         W, H = start.width, start.height
         cand = res.camera.scaled(W, H)
         sx, sy = W / res.camera.width, H / res.camera.height
-        k = self.sigma_inflation
-        sigma = {"fx": k * res.sigma["fx"] * sx, "fy": k * res.sigma["fy"] * sy, "cx": k * res.sigma["cx"] * sx,
+        kf, k = self.sigma_inflation_focal, self.sigma_inflation
+        sigma = {"fx": kf * res.sigma["fx"] * sx, "fy": kf * res.sigma["fy"] * sy, "cx": k * res.sigma["cx"] * sx,
                  "cy": k * res.sigma["cy"] * sy}
         yaw, pitch = res.rotation_range_deg["yaw"], res.rotation_range_deg["pitch"]
         # Yaw observes fx and cx, pitch fy and cy; one tied focal is observed by either. cy from yaw alone comes
@@ -166,4 +171,5 @@ class WindowEstimator:
             return math.nan
         w, h = self.bundle.camera.width, self.bundle.camera.height
         held = {f.kf for f in self.tracker.frames if self.is_held(f.kf)}
-        return self.bundle.held_out_cost(self.tracker, camera.scaled(w, h), held)
+        train = {f.kf for f in self.tracker.frames} - held
+        return self.bundle.held_out_cost(self.tracker, camera.scaled(w, h), held, train)
