@@ -1,11 +1,12 @@
 """The window estimator beside the per-triplet bundle estimator, on the same bags: synthetic turns (seeds beyond the
-tests'), 15 % wrong nominal, 60 frames, 640x192; and the shared real KITTI frames from a 10 % wrong nominal.
+tests'), 15 % wrong nominal, 60 frames, 640x192 and 1242x375; and the shared real KITTI frames from a +-10 % wrong
+nominal.
 
 Per run: final error against the truth, accepts, whether any published K had a parameter worse than the nominal,
 wall time, and (window) ms per keyframe from the round log. Writes bench/results/window.json with the commit,
 command, date, machine and load average.
 
-    python bench/bench_window.py [--seeds 0 1 2 11 12 13] [--estimators bundle window]
+    python bench/bench_window.py [--seeds 0 1 2 11 12 13] [--big-seeds 21 22] [--estimators bundle window]
 """
 from __future__ import annotations
 
@@ -74,6 +75,8 @@ def _replay(bag: Path, params: Path, tmp: Path) -> dict:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 11, 12, 13])
+    ap.add_argument("--big-seeds", type=int, nargs="*", default=[21, 22],
+                    help="seeds of 1242x375 turns bags (KITTI's size), 15 %% nominal")
     ap.add_argument("--estimators", nargs="+", default=["bundle", "window"])
     ap.add_argument("--out", default=str(REPO / "bench" / "results" / "window.json"))
     args = ap.parse_args()
@@ -85,10 +88,16 @@ def main() -> int:
             bag = tmp / f"turns_s{s}.mcap"
             _cli("synth", str(bag), "--motion", "turns", "--frames", "60", "--nominal-error", "0.15", "--seed", str(s))
             bags.append((f"turns seed {s}", bag, "synthetic.yaml"))
+        for s in args.big_seeds:
+            bag = tmp / f"turns_big_s{s}.mcap"
+            _cli("synth", str(bag), "--motion", "turns", "--frames", "60", "--nominal-error", "0.15", "--seed", str(s),
+                 "--width", "1242", "--height", "375")
+            bags.append((f"turns 1242x375 seed {s}", bag, "synthetic.yaml"))
         if KITTI.is_dir():
-            bag = tmp / "kitti78.mcap"
-            _cli("kitti2bag", str(KITTI), str(bag), "--nominal-error", "0.1")
-            bags.append(("kitti 78 real, 10 %", bag, "kitti.yaml"))
+            for err in ("0.1", "-0.1"):
+                bag = tmp / f"kitti78_{err}.mcap"
+                _cli("kitti2bag", str(KITTI), str(bag), "--nominal-error", err)
+                bags.append((f"kitti 78 real, {float(err):+.0%}", bag, "kitti.yaml"))
         for name, bag, base in bags:
             for est in args.estimators:
                 row = {"bag": name, "estimator": est, **_replay(bag, _params(tmp, base, est), tmp)}

@@ -48,7 +48,8 @@ PARAMS: tuple[ParamSpec, ...] = (
               "may change", 0.01, 1000.0),
     ParamSpec("ba_shape", False, "Bundle estimator, fisheye: also learn the shape parameters (alpha, beta, xi); "
               "off = they keep the published values (fx and the shape trade, see the README)"),
-    ParamSpec("track_max_width", 1280, "Bundle estimator: corners are tracked at the image size, downscaled to at "
+    ParamSpec("track_max_width", 1280, "Window and bundle estimators: corners are tracked at the image size, "
+              "downscaled to at "
               "most this width; 0 = always the image size", 0, 16384, read_only=True),
     ParamSpec("ba_prior_weight", 0.01, "Bundle estimator: weight of the learned depth prior, (log z - log z_net)^2 "
               "per corner against a squared pixel of reprojection error", 0.0, 100.0),
@@ -81,7 +82,8 @@ PARAMS: tuple[ParamSpec, ...] = (
               "yaw for fx, pitch for fy, any rotation for cx and cy", 0.0, 10.0),
     ParamSpec("min_change", 0.001, "Proposals closer than this (relative to fx) to the published K are held",
               0.0, 1.0),
-    ParamSpec("max_uncertainty", 0.02, "Bundle estimator: largest 1-sigma of a changed parameter (relative to fx; "
+    ParamSpec("max_uncertainty", 0.02, "Window and bundle estimators: largest 1-sigma of a changed "
+              "focal length (relative to fx; bundle: also "
               "cx, cy in pixels / fx) from the adjustment's normal equations", 0.0, 1.0),
     ParamSpec("aggregate_rounds", 5, "Rounds whose estimates are combined (median) into the candidate", 1, 100),
     ParamSpec("holdout_every", 4, "Every n-th triplet is held out of training for the A/B test", 2, 100),

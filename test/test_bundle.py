@@ -131,8 +131,9 @@ def test_forward_motion_reports_the_focal_length_as_unknown():
 
 
 def test_calibrator_bundle_estimator_on_rendered_turns():
-    """The calibrator's default estimator on rendered 640x192 turns with the true depth as prior (random nets:
-    the depth net is replaced, and the bundle frees the poses): fx within 1 %, cx within 2 px, cy within 4 px (a
+    """The calibrator's per-triplet bundle estimator (the fisheye default; `estimator: bundle` for a pinhole) on
+    rendered 640x192 turns with the true depth as prior (random nets: the depth net is replaced, and the bundle
+    frees the poses): fx within 1 %, cx within 2 px, cy within 4 px (a
     29 deg tall image observes cy less well). 30 frames; measured fx -0.57 %, cx -1.4 px, cy +3.1 px."""
     import torch
 
@@ -144,7 +145,8 @@ def test_calibrator_bundle_estimator_on_rendered_turns():
     torch.manual_seed(0)
     seq = generate("turns", frames=30, seed=0, width=W, height=H, nominal_error=0.15)
     cal = OnlineCalibrator(SelfCalModel(ModelConfig(width=160, height=64)),
-                           PinholeCamera.from_K(seq.K_nominal, W, H), CalibratorConfig(net_width=320, net_height=96))
+                           PinholeCamera.from_K(seq.K_nominal, W, H),
+                           CalibratorConfig(net_width=320, net_height=96, estimator="bundle"))
     assert cal.estimator == "bundle"
     ests = []
     for i in range(len(seq.images)):

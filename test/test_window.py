@@ -185,3 +185,41 @@ def test_frames_without_trackable_texture_hold_with_a_reason():
             assert not est.accepted
     assert reasons and all(r.startswith("hold:") for r in reasons), reasons
     assert cal.published == nominal
+
+
+def test_the_solve_is_start_independent_at_kitti_size():
+    """Turns at 1242x375 (seed 3, 48 frames), four starts: 0.85, 0.9, 1.1 and 1.2 x the true focal with the
+    principal point 10-20 px off. The window solve is warm-started from each and must end at one K: fx within
+    0.3 % and cx within 1 px of each other, and fx within 1 % of the truth. (cy: 1.4 deg of pitch does not observe
+    it, so the gate keeps it; its spread is not asserted.) The depth is a constant 15 m: the solve is depth-free."""
+    import torch
+
+    from selfcal_ros.core.calib.window_estimator import WindowEstimator
+    from selfcal_ros.core.keyframes import Keyframe
+
+    seq = generate("turns", 48, 3, 1242, 375)
+    K = seq.K
+    truth = PinholeCamera(1242, 375, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+    greys = [cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) for im in seq.images]
+    net = [torch.from_numpy(cv2.resize(im, (320, 96))).permute(2, 0, 1).float() / 255 for im in seq.images]
+
+    def depth_fn(x: torch.Tensor) -> torch.Tensor:
+        return torch.full((len(x), 1, x.shape[2], x.shape[3]), 15.0)
+
+    ends = []
+    for s, dcx, dcy in ((0.85, 20, -10), (0.9, -15, 8), (1.1, 12, 4), (1.2, -20, -5)):
+        start = PinholeCamera(1242, 375, s * K[0, 0], s * K[1, 1], K[0, 2] + dcx, K[1, 2] + dcy)
+        est = WindowEstimator()
+        ev = None
+        for i in range(len(greys)):
+            est.push(Keyframe(i, 0.1 * i, net[i], grey=greys[i]))
+            if i >= 5 and i % 3 == 2 or i == len(greys) - 1:
+                out = est.run_round(start, depth_fn)
+                ev = out if not isinstance(out, str) else ev
+        assert ev is not None
+        ends.append(ev.candidate)
+    fx = np.array([c.fx for c in ends])
+    cx = np.array([c.cx for c in ends])
+    assert fx.max() / fx.min() - 1 < 0.003, fx
+    assert cx.max() - cx.min() < 1.0, cx
+    assert np.all(np.abs(fx / truth.fx - 1) < 0.01), fx / truth.fx - 1

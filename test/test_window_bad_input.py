@@ -46,7 +46,8 @@ def _never_worse(cal: OnlineCalibrator, truth: PinholeCamera, nominal: PinholeCa
     assert ests and all(e.reason for e in ests)
     for cam in [e.published for e in ests] + [cal.published]:
         for n in ("fx", "fy"):
-            assert abs(getattr(cam, n) / getattr(truth, n) - 1) <= abs(getattr(nominal, n) / getattr(truth, n) - 1) + 5e-4
+            err, err0 = abs(getattr(cam, n) / getattr(truth, n) - 1), abs(getattr(nominal, n) / getattr(truth, n) - 1)
+            assert err <= err0 + 5e-4, (n, cam)
         for n in ("cx", "cy"):
             assert abs(getattr(cam, n) - getattr(truth, n)) <= abs(getattr(nominal, n) - getattr(truth, n)) + 0.05
 

@@ -1,4 +1,4 @@
-"""OnlineCalibrator: frames in -> keyframe triplets -> fine-tuning rounds -> gated estimates of K.
+"""OnlineCalibrator: frames in -> keyframes -> estimation rounds -> gated estimates of K.
 
 ROS-free and synchronous, so `selfcal replay` and the node drive exactly the same code, and a replay is
 deterministic for a seed. What is learned, and what is frozen (why: CPU budget and DESIGN.md's error analysis):
@@ -7,11 +7,13 @@ deterministic for a seed. What is learned, and what is frozen (why: CPU budget a
   fine-tuned (Adam, lr_pose), so pose still adapts to the K being learned at a fraction of the cost
 - K: an IntrinsicNet at the net size, initialised from the published K (Adam, lr_intrinsics)
 Each round (estimator "photometric") = `steps_per_round` steps over random training triplets; the round's estimate
-is the mean K of its second half (Polyak average). With the estimator "bundle" (the pinhole default) a round is
+is the mean K of its second half (Polyak average). With the estimator "bundle" (the fisheye default) a round is
 `steps_per_round` Levenberg-Marquardt iterations of a sparse bundle adjustment over all training triplets
-(core/bundle.py: tracked corners, free poses and corner depths, the frozen depth as prior, K shared). Either way the
-candidate is the median over the last `aggregate_rounds` rounds, and the ConfidenceGate decides whether it replaces
-the published K (its A/B test is photometric, on held-out triplets).
+(core/bundle.py: tracked corners, free poses and corner depths, the frozen depth as prior, K shared); for both the
+candidate is the median over the last `aggregate_rounds` rounds and the gate's A/B is photometric, on held-out
+triplets. With the estimator "window" (the pinhole default) a round is one GTSAM solve of the tracks kept across
+the keyframe window (core/calib/), its evidence is per parameter, and its A/B is a cross-validated reprojection
+cost on held-out keyframes.
 """
 from __future__ import annotations
 

@@ -1,11 +1,15 @@
 """ConfidenceGate: decide whether a candidate K replaces the published one, and say why.
 
 Pure logic (no torch, no ROS) so every rule is unit-testable. A candidate is accepted only when
-(1) observability: the motion excited the parameters it changes (DESIGN.md: yaw observes fx, pitch observes fy,
-    any rotation observes cx/cy); unobservable parameters keep their published value,
+(1) observability: the motion excited the parameters it changes (rate rule: yaw observes fx, pitch observes fy,
+    any rotation observes cx/cy; or the estimator's own per-parameter evidence, `observed`, as the window
+    estimator gives it: window rotation about the right axis and a small marginal sigma); unobservable parameters
+    keep their published value, and with per-parameter sigmas a parameter moves only `min_change_sigmas` away,
 (2) plausibility: every changed parameter is within `max_deviation` of the nominal K,
 (3) stability: the last `stable_rounds` candidates agree within `stability_tol`,
-(4) an A/B test: the proposal lowers the photometric loss against the published K on held-out triplets.
+(4) certainty (where the estimator gives a relative 1-sigma) and a minimum change `min_change`,
+(5) an A/B test: the proposal lowers the held-out loss against the published K (photometric on held-out triplets,
+    or the window estimator's cross-validated reprojection cost on held-out keyframes).
 
 Fisheye cameras (FisheyeCamera: ucm / eucm / ds) add their shape parameters: observable with any rotation (like cx,
 cy: they bend image offsets about the principal point); plausible within `max_deviation` of the nominal's value

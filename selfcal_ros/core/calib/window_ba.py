@@ -325,7 +325,8 @@ class WindowBundle:
                 T = self.poses[frames_kf[lst[0][0]]]
                 r = float(np.linalg.norm(self.points[tid] - T[:3, 3]))
                 graph.add(gtsam.PriorFactorPoint3(L(tid), gtsam.Point3(*self.points[tid]),
-                                                  gtsam.noiseModel.Isotropic.Sigma(3, cfg.vague_prior_rel * max(r, 1e-3))))
+                                                  gtsam.noiseModel.Isotropic.Sigma(3, cfg.vague_prior_rel
+                                                                                   * max(r, 1e-3))))
         for kf in used_kf:
             values.insert(X(kf), gtsam.Pose3(self.poses[kf]))
         if anchor in used_kf:
@@ -479,6 +480,7 @@ class WindowBundle:
             q = (K @ pc[front].T).T
             r = np.linalg.norm(q[:, :2] / q[:, 2:3] - img[front], axis=1)
             behind = int((~front).sum())          # scored as an outlier residual
-            total += float(np.where(r <= h, 0.5 * r * r, h * (r - 0.5 * h)).sum()) + behind * h * (cfg.outlier_px - 0.5 * h)
+            total += float(np.where(r <= h, 0.5 * r * r, h * (r - 0.5 * h)).sum())
+            total += behind * h * (cfg.outlier_px - 0.5 * h)
             n += len(r) + behind
         return total / n if n else math.nan

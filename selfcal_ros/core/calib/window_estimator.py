@@ -1,9 +1,10 @@
 """The geometric estimator of the default path: keyframes -> long tracks -> GTSAM window bundle -> evidence.
 
 `WindowEstimator` owns the tracker (tracks.py), the bundle state (window_ba.py) and the learned depth of each
-keyframe (the landmark prior). The calibrator pushes keyframes as they arrive; a round, on the worker thread,
-tracks the keyframes pushed since the last one, solves the window, and turns the solve into the gate's evidence:
-per parameter, whether the data observes it (window rotation about the right axis and a small marginal sigma).
+keyframe (it only sets the window's metric scale). The calibrator pushes keyframes as they arrive; a round, on the
+worker thread, tracks the keyframes pushed since the last one, solves the window, and turns the solve into the
+gate's evidence: per parameter, whether the data observes it (window rotation about the right axis and a small
+marginal sigma).
 
 Keyframes are split by index: every `holdout_every`-th is held out of the solve and only scores K in the gate's
 geometric A/B (`held_out_cost`), so the A/B never judges a K on the observations it was fitted to.
@@ -130,7 +131,8 @@ class WindowEstimator:
         if not res.ok:
             self.bundle.camera = start.scaled(grey_w, grey_h)    # a failed solve is no warm start
             if self.tracker.lost_all > lost:
-                return f"every track was lost, the window restarted at keyframe {self.tracker.frames[0].kf}; {res.reason}"
+                first = self.tracker.frames[0].kf
+                return f"every track was lost, the window restarted at keyframe {first}; {res.reason}"
             return res.reason
         return self._evidence(res, start, ms)
 
