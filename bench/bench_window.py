@@ -1,6 +1,6 @@
 """The window estimator beside the per-triplet bundle estimator, on the same bags: synthetic turns (seeds beyond the
-tests'), 15 % wrong nominal, 60 frames, 640x192 and 1242x375; and the shared real KITTI frames from a +-10 % wrong
-nominal.
+tests'), 15 % wrong nominal, 60 frames, 640x192 and 1242x375; and the shared real KITTI frames from a 10 % wrong
+nominal (three seeds: both signs).
 
 Per run: final error against the truth, accepts, whether any published K had a parameter worse than the nominal,
 wall time, and (window) ms per keyframe from the round log. Writes bench/results/window.json with the commit,
@@ -94,10 +94,10 @@ def main() -> int:
                  "--width", "1242", "--height", "375")
             bags.append((f"turns 1242x375 seed {s}", bag, "synthetic.yaml"))
         if KITTI.is_dir():
-            for err in ("0.1", "-0.1"):
-                bag = tmp / f"kitti78_{err}.mcap"
-                _cli("kitti2bag", str(KITTI), str(bag), "--nominal-error", err)
-                bags.append((f"kitti 78 real, {float(err):+.0%}", bag, "kitti.yaml"))
+            for seed in ("0", "1", "2"):            # the seed picks the signs of the 10 % error
+                bag = tmp / f"kitti78_{seed}.mcap"
+                _cli("kitti2bag", str(KITTI), str(bag), "--nominal-error", "0.1", "--seed", seed)
+                bags.append((f"kitti 78 real, 10 %, seed {seed}", bag, "kitti.yaml"))
         for name, bag, base in bags:
             for est in args.estimators:
                 row = {"bag": name, "estimator": est, **_replay(bag, _params(tmp, base, est), tmp)}

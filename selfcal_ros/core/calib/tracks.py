@@ -19,6 +19,16 @@ import numpy as np
 _LK = dict(winSize=(21, 21), maxLevel=3, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
 
 
+def normalise_grey(grey: np.ndarray, mean: float = 128.0, std: float = 48.0) -> np.ndarray:
+    """(h, w) uint8 -> the same with this mean and standard deviation (unchanged when it has no contrast)."""
+    m, sd = cv2.meanStdDev(grey)
+    m, sd = float(m[0, 0]), float(sd[0, 0])
+    if sd < 1.0:
+        return grey
+    out = grey.astype(np.float32) * (std / sd) + (mean - m * std / sd)
+    return np.clip(out, 0.0, 255.0).astype(np.uint8)
+
+
 @dataclass
 class FrameTracks:
     """One keyframe's observations: ids (N,) int64 track ids, pts (N, 2) float32 pixels at the tracking size."""
@@ -40,6 +50,9 @@ class TrackerConfig:
     # chained LK drifts a little per pair and the drift adds up along a track (measured on synthetic turns,
     # 640x192: median 0.5 px off the true projection after one pair, 1.5 px after 4, 2.8 px after 8). 0 = no limit.
     max_track_age: int = 8
+    # Each image is brought to one mean and contrast before tracking: LK assumes constant brightness, and real
+    # cameras change exposure from frame to frame (a global gain is removed exactly).
+    normalise: bool = True
 
 
 @dataclass
@@ -66,6 +79,8 @@ class WindowTracker:
 
     def add(self, kf: int, stamp: float, grey: np.ndarray, mask: np.ndarray | None = None) -> FrameTracks:
         """grey (h, w) uint8 at the tracking size; mask (h, w) bool/uint8 where corners may be (a lens circle)."""
+        if self.config.normalise:
+            grey = normalise_grey(grey)
         ids = np.zeros(0, np.int64)
         pts = np.zeros((0, 2), np.float32)
         prev = self.frames[-1] if self.frames else None
