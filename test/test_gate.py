@@ -104,3 +104,21 @@ def test_candidate_at_another_resolution_is_rescaled():
     assert d.accepted
     assert (d.camera.width, d.camera.height) == (640, 192)
     assert d.camera.fx == pytest.approx(GOOD.fx) and d.camera.cx == pytest.approx(GOOD.cx)
+
+
+def test_per_parameter_evidence_moves_only_what_it_observes_beyond_its_sigma():
+    """The window estimator's evidence: observed per parameter plus a 1-sigma in pixels. cy is unobserved and keeps
+    its value; cx is observed but within one sigma of the published value and keeps it too; the focal moves. When
+    nothing is beyond its sigma, the hold says so (not a 0 % change)."""
+    from selfcal_ros.core.gate import HoldReason
+
+    observed = {"fx": True, "fy": True, "cx": True, "cy": False}
+    sigma = {"fx": 2.0, "fy": 2.0, "cx": 10.0, "cy": 3.0}
+    gate = ConfidenceGate(GateConfig(), NOMINAL)
+    for _ in range(3):
+        d = gate.decide(GOOD, NOMINAL, TURN, lower_for(GOOD), observed=observed, sigma_px=sigma)
+    assert d.accepted, d.reason
+    assert d.camera.fx == GOOD.fx and d.camera.cx == NOMINAL.cx and d.camera.cy == NOMINAL.cy
+    near = PinholeCamera(640, 192, GOOD.fx + 1.0, GOOD.fy + 1.0, GOOD.cx, GOOD.cy)
+    d = gate.decide(near, d.camera, TURN, lower_for(near), observed=observed, sigma_px=sigma)
+    assert not d.accepted and d.code == HoldReason.NO_CHANGE and "within 1 sigma" in d.reason, d.reason

@@ -46,8 +46,9 @@ def replay(bag: Path, tmp: Path, *extra: str) -> dict:
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_turns_recalibrate_a_15_percent_wrong_nominal(tmp_path, seed):
     """Three scenes and error directions (seed 2's nominal is 15 % short), the default (window) estimator.
-    Measured: fx -0.55 / +0.83 / +1.51 %; cx and cy keep the nominal's -9.4 / +9.4 px and +2.7 px (at 640x192
-    their inflated sigma is above max_sigma_px, and 1.4 deg of pitch does not observe cy), 17-18 s each."""
+    Measured (bench/results/window.json): fx -0.35 / +0.11 / -0.21 %; cx and cy keep the nominal's -9.4 / +9.4 px
+    and +2.7 px (at 640x192 their inflated sigma is above max_sigma_px, and 1.4 deg of pitch does not observe cy),
+    about 20 s each."""
     r = replay(synth(tmp_path, "turns", 60, seed=seed), tmp_path, "--params", SYNTH)
     assert abs(r["initial_error"]["fx_pct"]) == pytest.approx(15.0, abs=0.01)
     e, e0 = r["error"], r["initial_error"]

@@ -127,9 +127,9 @@ def _never_worse(r: dict) -> None:
 
 
 def test_replay_turns_improves_a_15_percent_wrong_nominal_and_never_publishes_worse(tmp_path):
-    """Seed 0, 60 frames, 640x192 (the bundled model's depth only sets the scale). Measured: fx -0.55 %; cx held at
+    """Seed 0, 60 frames, 640x192 (the bundled model's depth only sets the scale). Measured: fx -0.35 %; cx held at
     the nominal's -9.4 px (its inflated 1-sigma, ~5 px at this size, is above max_sigma_px) and cy at +2.66 px (1.4
-    deg of pitch does not observe it), 18 s."""
+    deg of pitch does not observe it), 20 s."""
     bag = tmp_path / "t.mcap"
     out = run_cli("synth", str(bag), "--motion", "turns", "--frames", "60", "--nominal-error", "0.15")
     assert out.returncode == 0, out.stderr
@@ -152,8 +152,8 @@ def test_replay_straight_moves_nothing(tmp_path):
 
 
 def test_replay_shared_kitti_frames_from_10_percent_never_publishes_worse(tmp_path, kitti_drive):
-    """78 real frames with little rotation: the window holds (measured: the solve is indeterminate there, its
-    marginal sigma infinite), or what it publishes is closer to the truth in every parameter."""
+    """78 real frames with little rotation: the window holds (measured: its poses show 0.1-0.5 deg of rotation,
+    below what observes any parameter), or what it publishes is closer to the truth in every parameter."""
     bag = tmp_path / "k.mcap"
     out = run_cli("kitti2bag", str(kitti_drive), str(bag), "--nominal-error", "0.1")
     assert out.returncode == 0, out.stderr

@@ -233,6 +233,11 @@ class ConfidenceGate:
         change = max(moved.values(), default=0.0)
         changed = tuple(n for n in names if moved.get(n, 0.0) >= cfg.min_change)
         if change < cfg.min_change:
+            if sigma_px is not None and not any(take[n] for n in names):
+                text = ", ".join(f"{n} {abs(candidate.as_dict()[n] - published.as_dict()[n]):.2f} < "
+                                 f"{cfg.min_change_sigmas * sigma_px.get(n, math.inf):.2f} px" for n in names)
+                return hold(HoldReason.NO_CHANGE, f"hold: candidate within {cfg.min_change_sigmas:g} sigma of the "
+                            f"published K ({text})", math.sqrt(stab_conf * exc_conf), spread=spread)
             return hold(HoldReason.NO_CHANGE, f"hold: candidate within {100 * change:.3f} % of the published K (min change "
                         f"{100 * cfg.min_change:.2f} %)", math.sqrt(stab_conf * exc_conf), spread=spread)
 
