@@ -223,3 +223,17 @@ def test_the_solve_is_start_independent_at_kitti_size():
     assert fx.max() / fx.min() - 1 < 0.003, fx
     assert cx.max() - cx.min() < 1.0, cx
     assert np.all(np.abs(fx / truth.fx - 1) < 0.01), fx / truth.fx - 1
+
+
+def test_replay_with_movers_noise_and_exposure_at_kitti_size(tmp_path):
+    """Turns at 1242x375, seed 0, 15 % nominal, with 3 independently moving cars, sensor noise (2 grey levels) and a
+    drifting exposure (+-20 %). Measured: fx +0.71 %, cx +1.5 px (from -18 px), cy held at the nominal's +5.2 px
+    (seed 3, in bench/NOTES.md: fx +1.15 %, cx -1.9 px), 50 s."""
+    bag = tmp_path / "e.mcap"
+    out = run_cli("synth", str(bag), "--motion", "turns", "--frames", "60", "--nominal-error", "0.15", "--movers", "3",
+                  "--noise", "2", "--exposure", "0.2", "--width", "1242", "--height", "375")
+    assert out.returncode == 0, out.stderr
+    r = _replay(bag, tmp_path, _params(tmp_path))
+    e = r["error"]
+    assert abs(e["fx_pct"]) < 1.5 and abs(e["cx_px"]) < 3.0, r["final"]
+    _never_worse(r)
