@@ -237,3 +237,30 @@ def test_replay_with_movers_noise_and_exposure_at_kitti_size(tmp_path):
     e = r["error"]
     assert abs(e["fx_pct"]) < 1.5 and abs(e["cx_px"]) < 3.0, r["final"]
     _never_worse(r)
+
+
+def test_replay_shared_euroc_camera_standing_still_moves_nothing(tmp_path):
+    """95 real EuRoC frames (752x480 grey, undistorted to an exact pinhole), a drone standing still (1.8 px of
+    image motion over the clip), from a 10 % wrong nominal. With the default keyframe rule no frame moves enough to
+    make a keyframe; with every frame forced to be one (min_keyframe_motion_px 0) the window's rounds run on real
+    sensor noise and vibration and hold: without translation no track has the parallax to be triangulated.
+    Either way nothing is published."""
+    drive = REPO.parent / "shared" / "data" / "euroc_v101_micro" / "2014_06_25" / "2014_06_25_drive_0001_sync"
+    if not drive.is_dir():
+        pytest.skip(f"shared EuRoC frames not found at {drive}")
+    bag = tmp_path / "euroc.mcap"
+    out = run_cli("kitti2bag", str(drive), str(bag), "--camera", "0", "--nominal-error", "0.1")
+    assert out.returncode == 0, out.stderr
+    params = _params(tmp_path)
+    r = _replay(bag, tmp_path, params)
+    assert r["rounds"] == 0 and "no round ran" in r["reason"], r["reason"]
+    assert r["final"] == pytest.approx(r["initial"])
+    doc = yaml.safe_load(params.read_text())
+    doc["recalibrator"]["ros__parameters"]["min_keyframe_motion_px"] = 0.0
+    params.write_text(yaml.safe_dump(doc))
+    r = _replay(bag, tmp_path, params)
+    assert len(r["gate"]) >= 10
+    assert not any(g["accepted"] for g in r["gate"])
+    assert all("no parallax" in g["reason"] or "not observable" in g["reason"] for g in r["gate"]), \
+        [g["reason"] for g in r["gate"]]
+    assert r["final"] == pytest.approx(r["initial"])

@@ -356,8 +356,9 @@ class WindowBundle:
         obs = self._in_front(tracker.observations(train_kf, cfg.min_obs), frames_kf)
         train_order = [k for k in frames_kf if k in train_kf]
         if len(train_order) < 3 or len(obs) < 20:
-            return self._failed(f"too few tracks in the window ({len(obs)} landmarks seen {cfg.min_obs}+ times in "
-                                f"{len(train_order)} keyframes)")
+            return self._failed(f"too few tracks in the window ({len(obs)} triangulated landmarks seen "
+                                f"{cfg.min_obs}+ times in {len(train_order)} keyframes; a camera that does not "
+                                f"translate gives no parallax)")
         cal0 = _cal(self.camera)
         graph, values, n_obs = self._graph(obs, frames_kf, True, train_order[0], cal0)
         held = [i for i, n in enumerate(("fx", "fy", "", "cx", "cy")) if n and n not in free]
