@@ -72,7 +72,7 @@ def main() -> int:
             accepted = [g for g in r["gate"] if g["accepted"]]
             row = {"start": {"f_scale": s, "dcx_px": dcx, "dcy_px": dcy}, "selfcal": {
                 "error": r["error"], "final": r["final"], "accepted": len(accepted), "wall_s": round(wall, 1),
-                "first_accept_stream_s": (round(accepted[0]["t"] - float(seq.stamps[0]), 2) if accepted else None)}}
+                "first_accept_stream_s": (round(accepted[0]["t"], 2) if accepted else None)}}
             if not args.no_colmap:
                 nominal = {"fx": Kn[0, 0], "fy": Kn[1, 1], "cx": Kn[0, 2], "cy": Kn[1, 2]}
                 c = run_colmap(seq.images, nominal, truth, tmp / f"colmap_{s}", timeout_s=600.0, threads=2)
