@@ -6,7 +6,10 @@ Each new keyframe:
 - pyramidal LK from the previous keyframe, kept only where the backward flow returns within `fb_px`;
 - fundamental-matrix RANSAC on the pair: a point that breaks the dominant (static-scene) epipolar geometry is an
   independently moving object, and its whole track is rejected;
-- replenishment up to `max_corners`, away from the surviving tracks, at the full tracking resolution.
+- replenishment up to `max_corners`, away from the surviving tracks, at the full tracking resolution;
+- a track older than `max_track_age` keyframes goes on under a new id (bounded KLT drift per landmark);
+- when no track survives (a cut, a cover), the window restarts at that keyframe.
+Images are normalised to one mean and contrast first (exposure changes).
 Pure numpy + OpenCV; no torch, no ROS.
 """
 from __future__ import annotations
@@ -102,7 +105,8 @@ class WindowTracker:
         while len(self.frames) > self.window:
             self.frames.pop(0)
         if len(self._born) > 20 * self.config.max_corners:     # forget the births of dead tracks
-            self._born = {t: b for t, b in self._born.items() if t in set(ids.tolist())}
+            alive = set(ids.tolist())
+            self._born = {t: b for t, b in self._born.items() if t in alive}
         if len(self.rejected) > 50_000:     # ids only grow: forget rejections older than the window
             alive = {int(i) for f in self.frames for i in f.ids}
             self.rejected &= alive

@@ -9,9 +9,9 @@ round's poses, points and K, with GTSAM's Levenberg-Marquardt:
 - the calibration's marginal covariance, scaled by the a-posteriori variance factor, is the round's 1-sigma.
 New keyframes start from RANSAC PnP on the triangulated landmarks, else from the essential matrix with the
 previous keyframe; tracks become landmarks once they have the parallax to be triangulated (depth-free: see
-`_place`). Keyframes and tracks that leave the
-window are dropped (a bounded window, so the work per keyframe is bounded). `held_out_cost` is the gate's
-geometric A/B: the held-out keyframes' poses and landmarks re-fitted with K fixed at a given camera.
+`_place`). Keyframes and tracks that leave the window are dropped (a bounded window, so the work per keyframe is
+bounded). `held_out_cost` is the gate's geometric A/B, cross-validated: the training keyframes re-fitted with K
+fixed at a given camera, and the held-out keyframes scored against that structure.
 """
 from __future__ import annotations
 
@@ -80,7 +80,7 @@ def _aspect_factor(aspect: float, sigma: float) -> gtsam.CustomFactor:
     return gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(1, sigma), [KEY_K(0)], err)
 
 
-def _distance_factor(anchor: int, other: int, origin: np.ndarray, length: float, sigma: float) -> gtsam.CustomFactor:
+def _distance_factor(other: int, origin: np.ndarray, length: float, sigma: float) -> gtsam.CustomFactor:
     """|t_other - origin| = length: the window's scale gauge (the anchor pose, at `origin`, is held by a prior).
     Pose3's tangent is (rotation, body-frame translation), so d t / d xi_t = R."""
     def err(_f: gtsam.CustomFactor, v: gtsam.Values, H: list | None) -> np.ndarray:
@@ -336,7 +336,7 @@ class WindowBundle:
             far = max(used_kf, key=lambda k: float(np.linalg.norm(self.poses[k][:3, 3] - origin)))
             length = float(np.linalg.norm(self.poses[far][:3, 3] - origin))
             if cfg.depth_prior_rel <= 0 and length > 1e-6:
-                graph.add(_distance_factor(anchor, far, origin, length, 1e-2 * length))
+                graph.add(_distance_factor(far, origin, length, 1e-2 * length))
         if K_free:
             values.insert(KEY_K(0), cal)
             graph.add(gtsam.PriorFactorCal3_S2(KEY_K(0), cal, gtsam.noiseModel.Diagonal.Sigmas(
