@@ -194,7 +194,9 @@ class WindowBundle:
         ok = np.isfinite(d) & (d > 0.1) & (d < 500.0) & np.isfinite(z) & (z > 1e-3)
         if ok.sum() < 10:
             return 1.0
-        return float(np.clip(np.median(d[ok] / z[ok]), 1e-3, 1e3))
+        # A step between keyframes of a vehicle is centimetres to metres; outside that the net's depth is not metric
+        # (measured: a live node's first window started 1e-3 too small and every landmark failed the depth tests).
+        return float(np.clip(np.median(d[ok] / z[ok]), 0.02, 5.0))
 
     def _triangulate(self, tracker: WindowTracker, depth_at: DepthAt) -> None:
         """Landmarks for the unplaced tracks whose rays, from their first posed observation to their latest, are at
@@ -240,7 +242,7 @@ class WindowBundle:
                     if not ok:
                         break
                     pc = T[:3, :3].T @ (x - T[:3, 3])
-                    ok = pc[2] > 1e-3 and float(np.hypot(*(K @ (pc / pc[2]))[:2] - p)) < 2.0
+                    ok = pc[2] > 0 and float(np.hypot(*(K @ (pc / pc[2]))[:2] - p)) < 2.0
                 if ok:
                     self.points[ts[j]] = x
                     d = depth_at(ka, pa[j:j + 1])[0] if cfg.depth_prior_rel > 0 else math.nan
@@ -290,7 +292,7 @@ class WindowBundle:
             x = self.points.get(tid)
             if x is None:
                 continue
-            if all((self.poses[frames_kf[fi]][:3, :3].T @ (x - self.poses[frames_kf[fi]][:3, 3]))[2] > 0.05
+            if all((self.poses[frames_kf[fi]][:3, :3].T @ (x - self.poses[frames_kf[fi]][:3, 3]))[2] > 0
                    for fi, _ in lst if frames_kf[fi] in self.poses):
                 out[tid] = lst
         return out
