@@ -391,7 +391,8 @@ class OnlineCalibrator:
                 lit = tensor.amax(0)
                 self._lit = lit if self._lit is None else torch.maximum(self._lit, lit)
                 self._lit_count += 1
-        if prev is not None and prev.shape == grey.shape:
+        # The image-geometry rotation cross-checks the triplet estimators' gate only; the window measures its own.
+        if prev is not None and prev.shape == grey.shape and self.estimator != "window":
             if self.fisheye:
                 kf.geo_rot = rotation_rates_model(prev, grey, cam_net, self._lens_numpy())
             else:
