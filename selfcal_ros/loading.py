@@ -5,6 +5,7 @@ Outside core on purpose: this is where the bundled model path, the checkpoint an
 """
 from __future__ import annotations
 
+import importlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -48,6 +49,9 @@ def load_model(params: dict[str, Any]) -> LoadedModel:
     if params.get("threads"):
         torch.set_num_threads(int(params["threads"]))  # process-wide: the node / replay process only
     model = SelfCalModel.load_checkpoint(path, map_location=device)
+    # torch's first optimizer imports torch._dynamo (1.6 s on 2 cores): here, at load, and not when the node
+    # builds its calibrator on the first image, where the frame queue overflowed meanwhile (5 of 60 frames lost).
+    importlib.import_module("torch._dynamo")
     depth_fn = None
     if params.get("depth_backend") == "onnx":
         from selfcal_ros.core.onnx_depth import OnnxDepth

@@ -46,6 +46,7 @@ CALIBRATED_TOPIC = "/camera/camera_info_calibrated"
 THREADS = ("ingest", "worker")
 WATCHDOG_PERIOD_S = 0.5
 BACKOFF_MAX_S = 30.0
+PAUSE_FOR_IMAGES_S = 0.25      # the longest the solver waits between iterations for the image queue to drain
 LOG_REPEAT_S = 60.0          # a repeated warning is logged again at most this often, with a count
 STATIONARY_S = 10.0          # stream seconds without a keyframe before diagnostics says "no motion"
 
@@ -61,13 +62,16 @@ def parse_failpoints(text: str) -> dict[str, int]:
 
 class FrameQueue:
     """Bounded FIFO of decoded frames between the image callback and the ingest thread; when full the *oldest*
-    frame is dropped (the newest motion matters most) and counted."""
+    frame is dropped (the newest motion matters most) and counted. `wait_idle` lets the worker give way to the
+    ingest: the solver holds the GIL inside each call into GTSAM, and an image thread that waits there each time
+    it releases the GIL (cv2, torch) fell behind a 10 Hz stream (measured: 7-18 of 60 frames dropped)."""
 
     def __init__(self, size: int) -> None:
         self.items: deque = deque()
         self.size = size
         self.dropped = 0
         self.peak = 0                  # high-water mark: the bench and diagnostics show the bound holds
+        self.busy = False              # an item was taken and is being ingested
         self.cond = threading.Condition()
 
     def __len__(self) -> int:
@@ -80,13 +84,25 @@ class FrameQueue:
                 self.dropped += 1
             self.items.append(item)
             self.peak = max(self.peak, len(self.items))
-            self.cond.notify()
+            self.cond.notify_all()
 
     def get(self, timeout: float) -> Any | None:
         with self.cond:
             if not self.items:
                 self.cond.wait(timeout)
+            self.busy = bool(self.items)
             return self.items.popleft() if self.items else None
+
+    def done(self) -> None:
+        """The item from get() is ingested."""
+        with self.cond:
+            self.busy = False
+            self.cond.notify_all()
+
+    def wait_idle(self, timeout: float) -> bool:
+        """Block until no frame waits or is being ingested (at most `timeout` s) -> whether it is idle."""
+        with self.cond:
+            return self.cond.wait_for(lambda: not self.items and not self.busy, timeout)
 
 
 def default_calibration_file(camera_name: str) -> Path:
@@ -432,6 +448,7 @@ class RecalibratorNode(Node):
                 return False
         # Built outside the lock: it takes ~0.5 s, and executor callbacks (camera_info, services) take the lock.
         cal = calibrator_from_params(self.params, nominal, start, self.loaded)
+        cal.window.pause = lambda: self.queue.wait_idle(PAUSE_FOR_IMAGES_S)   # images first, then the solve
         with self._lock:
             if self.nominal is not None and self.nominal != nominal:
                 cal.set_nominal(self.nominal)   # a new nominal arrived meanwhile
@@ -445,13 +462,19 @@ class RecalibratorNode(Node):
         while not self._stop.is_set():
             item = self.queue.get(timeout=0.2)
             if item is not None:
-                self.ingest(item)
+                try:
+                    self.ingest(item)
+                finally:
+                    self.queue.done()
 
     def ingest_pending(self) -> int:
         """Process every queued frame now, on the caller's thread (tests); returns how many."""
         n = 0
         while (item := self.queue.get(timeout=0.0)) is not None:
-            self.ingest(item)
+            try:
+                self.ingest(item)
+            finally:
+                self.queue.done()
             n += 1
         return n
 

@@ -62,6 +62,26 @@ class WindowResult:
     reason: str = ""
 
 
+def _optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, iterations: int,
+              pause: Callable[[], None] | None = None) -> gtsam.Values:
+    """GTSAM Levenberg-Marquardt, one iteration per call into C++, `pause()` before each. GTSAM holds the GIL
+    inside a call (one iteration: 40-100 ms on a 60-keyframe window at 640x192), so a caller that must not starve
+    another thread (the node's image ingest) yields there. Same stopping rule as optimize(): GTSAM's own check."""
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(iterations)
+    opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+    err = opt.error()
+    while opt.iterations() < iterations:
+        if pause is not None:
+            pause()
+        opt.iterate()
+        new = opt.error()
+        if not math.isfinite(new) or gtsam.checkConvergence(params, err, new) or opt.lambda_() >= 1e5:
+            break
+        err = new
+    return opt.values()
+
+
 def _cal(cam: PinholeCamera) -> gtsam.Cal3_S2:
     return gtsam.Cal3_S2(cam.fx, cam.fy, 0.0, cam.cx, cam.cy)
 
@@ -117,6 +137,7 @@ class WindowBundle:
     poses: dict[int, np.ndarray] = field(default_factory=dict)
     points: dict[int, np.ndarray] = field(default_factory=dict)
     priors: dict[int, tuple[int, float]] = field(default_factory=dict)   # track -> (keyframe, learned z-depth)
+    pause: Callable[[], None] | None = None    # called between solver iterations: lets a busier thread run
 
     def reset(self, camera: PinholeCamera | None = None) -> None:
         if camera is not None:
@@ -368,10 +389,8 @@ class WindowBundle:
             sig = np.full(5, 1e6)
             sig[held] = 1e-6
             graph.add(gtsam.PriorFactorCal3_S2(KEY_K(0), cal0, gtsam.noiseModel.Diagonal.Sigmas(sig)))
-        params = gtsam.LevenbergMarquardtParams()
-        params.setMaxIterations(cfg.iterations)
         try:
-            result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+            result = _optimize(graph, values, cfg.iterations, self.pause)
         except RuntimeError as e:    # an indeterminate system (degenerate window): hold
             return self._failed(f"bundle adjustment failed: {str(e).splitlines()[0][:120]}")
         cal = result.atCal3_S2(KEY_K(0))
@@ -387,6 +406,8 @@ class WindowBundle:
         n_par = 6 * len(train_order) + 3 * len(obs) + (2 if cfg.aspect_tie else 3)
         dof = max(2 * n - n_par, 1)
         var = float(2.0 * graph.error(result) / dof)
+        if self.pause is not None:
+            self.pause()
         sigma = self._sigma(graph, result, var)
         rng, rate = rotation_stats([self.poses[k] for k in train_order])
         self.camera = camera
@@ -456,9 +477,7 @@ class WindowBundle:
         saved_poses, saved_points = dict(self.poses), dict(self.points)
         try:
             graph, values, _ = self._graph(obs, frames_kf, False, train_order[0], _cal(camera))
-            params = gtsam.LevenbergMarquardtParams()
-            params.setMaxIterations(cfg.ab_iterations)
-            result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+            result = _optimize(graph, values, cfg.ab_iterations, self.pause)
             pts = {tid: np.asarray(result.atPoint3(L(tid))) for tid in obs}
         except RuntimeError:
             return math.nan

@@ -54,6 +54,7 @@ class WindowEstimator:
     sigma_inflation_focal: float = 1.5
     sigma_inflation: float = 3.0         # cx, cy
     config: WindowConfig = field(default_factory=WindowConfig)
+    pause: Callable[[], None] | None = None    # handed to the bundle: called between solver iterations
     tracker: WindowTracker = field(init=False)
     bundle: WindowBundle | None = field(init=False, default=None)
     _pending: list[Keyframe] = field(init=False, default_factory=list)
@@ -120,7 +121,7 @@ class WindowEstimator:
             self._track_size = self._pending[-1].grey.shape[:2]
         grey_h, grey_w = self._track_size
         if self.bundle is None or (self.bundle.camera.width, self.bundle.camera.height) != (grey_w, grey_h):
-            self.bundle = WindowBundle(start.scaled(grey_w, grey_h), self.config)
+            self.bundle = WindowBundle(start.scaled(grey_w, grey_h), self.config, pause=self.pause)
         lost = self.tracker.lost_all
         new = self._ingest(depth_fn)
         train = {f.kf for f in self.tracker.frames if not self.is_held(f.kf)}
