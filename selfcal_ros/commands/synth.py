@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import argparse
 
+from selfcal_ros.data.motion import MOTIONS
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("synth", help="render a synthetic sequence with ground-truth K, depth and poses",
@@ -11,9 +13,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                        "and /ground_truth/camera_info (the true K). --format kitti writes the KITTI raw layout "
                        "instead, plus GT depth and poses. Same seed, same output.")
     p.add_argument("out", help="output bag folder (e.g. seq.mcap), or the KITTI root folder with --format kitti")
-    p.add_argument("--motion", choices=("turns", "straight", "stationary", "mixed"), default="turns",
+    p.add_argument("--motion", choices=MOTIONS, default="turns",
                    help="turns: S-curves, yaw 0.5-1 deg/frame plus pitch/roll; straight: forward only; "
-                   "stationary: no motion; mixed: segments of all three (default: turns)")
+                   "stationary: no motion; mixed: segments of the first three; corner: one 98 deg turn at up to "
+                   "2 deg/frame, like a real intersection (default: turns)")
     p.add_argument("--frames", type=int, default=40, help="number of frames at 10 Hz (default 40)")
     p.add_argument("--seed", type=int, default=0, help="scene, texture and motion seed (default 0)")
     p.add_argument("--width", type=int, default=None, help="image width (default 640)")

@@ -36,6 +36,10 @@ class WindowConfig:
     huber_px: float = 1.0
     iterations: int = 20
     ab_iterations: int = 20
+    # Calibration steps after the joint solve (see `_k_steps`): each a Gauss-Newton step of K from the full
+    # system, then the poses and points re-fitted with K pinned (at most `k_inner_iterations`).
+    k_steps: int = 6
+    k_inner_iterations: int = 8
     # Landmark prior sigma relative to its learned depth; 0 = none (the default: the scale is held by one distance
     # factor instead, so a depth net that is wrong on these roads cannot bend the geometry).
     depth_prior_rel: float = 0.0
@@ -391,6 +395,7 @@ class WindowBundle:
             graph.add(gtsam.PriorFactorCal3_S2(KEY_K(0), cal0, gtsam.noiseModel.Diagonal.Sigmas(sig)))
         try:
             result = _optimize(graph, values, cfg.iterations, self.pause)
+            result = self._k_steps(graph, result)
         except RuntimeError as e:    # an indeterminate system (degenerate window): hold
             return self._failed(f"bundle adjustment failed: {str(e).splitlines()[0][:120]}")
         cal = result.atCal3_S2(KEY_K(0))
@@ -412,6 +417,42 @@ class WindowBundle:
         rng, rate = rotation_stats([self.poses[k] for k in train_order])
         self.camera = camera
         return WindowResult(camera, sigma, rng, rate, len(train_order), len(obs), n, math.sqrt(sq / max(n, 1)), var)
+
+    def _k_steps(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> gtsam.Values:
+        """Move K along its Gauss-Newton step, re-fitting the structure at each K (variable projection on K).
+
+        Why: a focal change moves every landmark depth with it, and far points make that direction of the joint
+        problem badly nonlinear: LM damps it and crawls (measured on a synthetic corner at 1242x375 from 1.1x f:
+        fx 743.8 -> 728.9 px in 39 iterations, ~0.2 px an iteration at the end, truth 719.1). With K pinned the
+        structure converges in 3-9 iterations, and the K part of the undamped full step is the Schur complement's
+        Newton step for K. A step is kept only when it lowers the joint cost (halved up to twice otherwise)."""
+        cfg = self.config
+        cost = graph.error(values)
+        for _ in range(cfg.k_steps):
+            if self.pause is not None:
+                self.pause()
+            try:
+                dk = graph.linearize(values).optimize(gtsam.EliminateQR).at(KEY_K(0))
+            except RuntimeError:     # indeterminate even with QR: keep the joint solve's K
+                break
+            if not np.all(np.isfinite(dk)) or float(np.abs(dk).max()) < 0.05:
+                break
+            cal = values.atCal3_S2(KEY_K(0))
+            for t in (1.0, 0.5, 0.25):
+                k_new = cal.retract(t * dk)
+                pinned = gtsam.NonlinearFactorGraph()
+                pinned.push_back(graph)
+                pinned.add(gtsam.PriorFactorCal3_S2(KEY_K(0), k_new, gtsam.noiseModel.Isotropic.Sigma(5, 1e-6)))
+                start = gtsam.Values(values)
+                start.update(KEY_K(0), k_new)
+                trial = _optimize(pinned, start, cfg.k_inner_iterations, self.pause)
+                trial_cost = graph.error(trial)
+                if math.isfinite(trial_cost) and trial_cost < cost:
+                    values, cost = trial, trial_cost
+                    break
+            else:
+                break
+        return values
 
     def _adopt_points(self, result: gtsam.Values, obs: dict[int, list[tuple[int, np.ndarray]]],
                       frames_kf: list[int], cal: gtsam.Cal3_S2) -> tuple[set[int], float, int]:
