@@ -223,8 +223,10 @@ class OnlineCalibrator:
             raise UserError(f"estimator must be auto, window, bundle or photometric, got {cfg.estimator!r}")
         if self.estimator == "window" and self.fisheye:
             raise UserError("estimator window is pinhole-only for now; use auto or bundle for a fisheye camera_model")
-        self.window = WindowEstimator(cfg.window_keyframes, cfg.holdout_every, cfg.min_window_rotation_deg,
-                                      cfg.gate.max_uncertainty, cfg.max_sigma_px, cfg.aspect_tie)
+        self.window = WindowEstimator(window=cfg.window_keyframes, holdout_every=cfg.holdout_every,
+                                      min_rotation_deg=cfg.min_window_rotation_deg,
+                                      max_sigma_focal=cfg.gate.max_uncertainty, max_sigma_px=cfg.max_sigma_px,
+                                      aspect_tie=cfg.aspect_tie)
         self.image_size: tuple[int, int] | None = None  # (width, height) of the incoming images
         self.published = start or nominal
         self._lock = threading.RLock()          # buffer and published K (held briefly)

@@ -47,6 +47,7 @@ class WindowEstimator:
     max_sigma_focal: float = 0.01        # 1-sigma of the focal relative to it
     max_sigma_px: float = 4.0            # 1-sigma of cx, cy in image pixels
     aspect_tie: bool = True
+    cross_rotation_deg: float = 45.0     # a turn this large observes the principal point on both axes (see _evidence)
     # The marginal sigma assumes unbiased tracks. Measured on synthetic turns (640x192, 60 frames, 15 % nominal,
     # seeds 0-5 and 11, tracks renewed every 8 keyframes): |error| / sigma of fx at most 1.3, of cx up to 2.7 and
     # of cy up to 3.4 (KLT drift along the weak directions). Sigmas are reported this many times larger, so that
@@ -148,8 +149,13 @@ class WindowEstimator:
         # Yaw observes fx and cx, pitch fy and cy; one tied focal is observed by either. cy from yaw alone comes
         # only through second-order terms, and measured on synthetic turns (1.4 deg of pitch) it ran 5-18 px off
         # with a 1.4 px sigma: so the principal point needs rotation about its own axis.
+        # A large turn is the exception: over a corner (synthetic, 1242x375, 98 deg of yaw, 1.2-2.7 deg of pitch,
+        # seeds 0, 1, 2, 4 from 0.9 or 1.1 x f) cy came within 2.7 px with a 1.5-4 px sigma, through the perspective
+        # terms; `cross_rotation_deg` of rotation about one axis therefore also observes the other coordinate.
+        cross = self.cross_rotation_deg
         need = {"fx": (max(yaw, pitch) if self.aspect_tie else yaw), "fy": (max(yaw, pitch) if self.aspect_tie
-                else pitch), "cx": yaw, "cy": pitch}
+                else pitch), "cx": yaw if pitch < cross else max(yaw, pitch),
+                "cy": pitch if yaw < cross else max(yaw, pitch)}
         observed, why = {}, {}
         for n in PARAMS:
             rel = sigma[n] / (cand.fx if n == "fx" else cand.fy) if n in ("fx", "fy") else None
