@@ -1,12 +1,13 @@
 """Start-independence and wall time, selfcal (default window estimator) beside COLMAP on the same frames.
 
-One synthetic `turns` bag at KITTI's 1242x375 (60 frames), replayed from four nominals: 0.85, 0.9, 1.1 and 1.2 x the
+One synthetic bag at KITTI's 1242x375 (`turns`, 60 frames; or `--motion corner`, one 98 deg turn like a real
+intersection), replayed from four nominals: 0.85, 0.9, 1.1 and 1.2 x the
 true focal, with the principal point 10-20 px off. COLMAP (bench/colmap.py: PINHOLE, incremental mapping,
 refine all) runs on the same decoded frames from the same nominal. Per start: the published error, the spread of
 the four published K, the stream time of the first accepted K, and the wall times of both (one run, one machine;
 the ratio is selfcal / COLMAP). Writes bench/results/starts.json with the commit, command, date, machine and load.
 
-    python bench/bench_starts.py [--seed 21] [--frames 60] [--no-colmap]
+    python bench/bench_starts.py [--seed 21] [--frames 60] [--motion turns] [--no-colmap] [--out FILE]
 """
 from __future__ import annotations
 
@@ -50,12 +51,13 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seed", type=int, default=21)
     ap.add_argument("--frames", type=int, default=60)
+    ap.add_argument("--motion", default="turns", help="synthetic motion: turns (S-curves) or corner (one 98 deg turn)")
     ap.add_argument("--no-colmap", action="store_true")
     ap.add_argument("--out", default=str(REPO / "bench" / "results" / "starts.json"))
     args = ap.parse_args()
     from selfcal_ros.data.synthetic import generate
 
-    seq = generate("turns", args.frames, args.seed, 1242, 375)
+    seq = generate(args.motion, args.frames, args.seed, 1242, 375)
     K = seq.K
     truth = {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2]}
     rows = []
@@ -87,7 +89,7 @@ def main() -> int:
     commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
     doc = {"commit": commit, "command": "python bench/bench_starts.py " + " ".join(sys.argv[1:]),
            "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "machine": cpu_model(),
-           "loadavg": os.getloadavg(), "seed": args.seed, "frames": args.frames, "size": [1242, 375],
+           "loadavg": os.getloadavg(), "seed": args.seed, "motion": args.motion, "frames": args.frames, "size": [1242, 375],
            "truth": truth, "published_spread": spread, "rows": rows}
     Path(args.out).write_text(json.dumps(doc, indent=1) + "\n")
     print(json.dumps({"published_spread": spread}))
