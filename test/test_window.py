@@ -239,6 +239,22 @@ def test_replay_with_movers_noise_and_exposure_at_kitti_size(tmp_path):
     _never_worse(r)
 
 
+def test_replay_corner_at_kitti_size_recalibrates_the_principal_point_too(tmp_path):
+    """A synthetic corner like the held-back real KITTI turn: one 98 deg turn in 51 frames at 1242x375, from a
+    10 % wrong nominal (fx +10 %, cx -12.2 px, cy +3.5 px). The turn observes cx and, past 45 deg, cy. Measured:
+    fx -0.41 %, cx -1.83 px, cy -1.19 px, 4 accepts, 40 s (bench/results/starts_corner.json has four starts)."""
+    bag = tmp_path / "c.mcap"
+    out = run_cli("synth", str(bag), "--motion", "corner", "--frames", "51", "--nominal-error", "0.1", "--width",
+                  "1242", "--height", "375")
+    assert out.returncode == 0, out.stderr
+    r = _replay(bag, tmp_path, _params(tmp_path))
+    e = r["error"]
+    assert abs(r["initial_error"]["cy_px"]) > 3.0
+    assert abs(e["fx_pct"]) < 1.0 and abs(e["cx_px"]) < 2.5 and abs(e["cy_px"]) < 2.5, r["final"]
+    assert r["final"]["cy"] != pytest.approx(r["initial"]["cy"])      # cy moved: a corner observes it
+    _never_worse(r)
+
+
 def test_replay_shared_euroc_camera_standing_still_moves_nothing(tmp_path):
     """95 real EuRoC frames (752x480 grey, undistorted to an exact pinhole), a drone standing still (1.8 px of
     image motion over the clip), from a 10 % wrong nominal. With the default keyframe rule no frame moves enough to
