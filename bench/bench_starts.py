@@ -4,8 +4,9 @@ One synthetic bag at KITTI's 1242x375 (`turns`, 60 frames; or `--motion corner`,
 intersection), replayed from four nominals: 0.85, 0.9, 1.1 and 1.2 x the
 true focal, with the principal point 10-20 px off. COLMAP (bench/colmap.py: PINHOLE, incremental mapping,
 refine all) runs on the same decoded frames from the same nominal. Per start: the published error, the spread of
-the four published K, the stream time of the first accepted K, and the wall times of both (one run, one machine;
-the ratio is selfcal / COLMAP). Writes bench/results/starts.json with the commit, command, date, machine and load.
+the four published K, the stream and wall time of the first accepted K (and its error), and the wall times of both
+(one run, one machine; the ratios are selfcal's whole replay, and its time to the first accept, over COLMAP's
+whole run). Writes bench/results/starts.json with the commit, command, date, machine and load.
 
     python bench/bench_starts.py [--seed 21] [--frames 60] [--motion turns] [--no-colmap] [--out FILE]
 """
@@ -72,15 +73,25 @@ def main() -> int:
             bag = _bag(seq, Kn, tmp / f"start_{s}.mcap")
             r, wall = _replay(bag, tmp / f"start_{s}.json")
             accepted = [g for g in r["gate"] if g["accepted"]]
+            first = accepted[0] if accepted else None
+            first_pub = r["published"][1] if len(r["published"]) > 1 else None     # [0] is the nominal
             row = {"start": {"f_scale": s, "dcx_px": dcx, "dcy_px": dcy}, "selfcal": {
                 "error": r["error"], "final": r["final"], "accepted": len(accepted), "wall_s": round(wall, 1),
-                "first_accept_stream_s": (round(accepted[0]["t"], 2) if accepted else None)}}
+                "first_accept_stream_s": round(first["t"], 2) if first else None,
+                # wall time from the replay's start (bag reading and model load included) to the first accept
+                "first_accept_wall_s": round(first["wall_s"], 2) if first else None,
+                "first_accept_error": ({"fx_pct": 100 * (first_pub["fx"] / truth["fx"] - 1),
+                                        "cx_px": first_pub["cx"] - truth["cx"], "cy_px": first_pub["cy"] - truth["cy"]}
+                                       if first_pub else None)}}
             if not args.no_colmap:
                 nominal = {"fx": Kn[0, 0], "fy": Kn[1, 1], "cx": Kn[0, 2], "cy": Kn[1, 2]}
                 c = run_colmap(seq.images, nominal, truth, tmp / f"colmap_{s}", timeout_s=600.0, threads=2)
                 row["colmap"] = {"error": c.get("error"), "wall_s": round(c.get("wall_s", float("nan")), 1),
                                  "produced_calibration": c.get("produced_calibration")}
                 row["wall_ratio_selfcal_over_colmap"] = round(wall / c["wall_s"], 2) if c.get("wall_s") else None
+                # the issue's ratio: wall time to the first confident (accepted) K over COLMAP's whole run
+                row["first_accept_ratio_over_colmap"] = (round(first["wall_s"] / c["wall_s"], 3)
+                                                         if first and c.get("wall_s") else None)
             print(json.dumps(row), flush=True)
             rows.append(row)
     finals = [r["selfcal"]["final"] for r in rows]

@@ -48,9 +48,9 @@ def _equidistant(cam: Camera | None) -> dict[str, Any] | None:
     return {"distortion_model": EQUIDISTANT, "k": info["k"], "d": info["d"], "fit_rms_px": rms}
 
 
-def _round_entry(est, t: float) -> dict[str, Any]:
+def _round_entry(est, t: float, wall_s: float) -> dict[str, Any]:
     d = est.decision
-    return {"t": t, "accepted": bool(d.accepted), "reason": d.reason, "round": est.round,
+    return {"t": t, "wall_s": wall_s, "accepted": bool(d.accepted), "reason": d.reason, "round": est.round,
             "confidence": d.confidence, "candidate": est.camera.as_dict(), "loss": est.loss,
             "loss_published": est.loss_published, "loss_candidate": est.loss_candidate,
             "excitation": est.excitation, "observable": est.observable}
@@ -85,7 +85,7 @@ def replay(bag: str | Path, params: dict[str, Any], log: Callable[[str], None] |
 
     def run(t: float) -> None:
         est = cal.run_round()
-        gate.append(_round_entry(est, t))
+        gate.append(_round_entry(est, t, time.perf_counter() - t_start))
         if est.accepted:
             published.append({"t": t, **est.published.as_dict(), "confidence": est.confidence})
         if log:

@@ -253,6 +253,8 @@ def test_replay_corner_at_kitti_size_recalibrates_the_principal_point_too(tmp_pa
     assert abs(e["fx_pct"]) < 1.0 and abs(e["cx_px"]) < 2.5 and abs(e["cy_px"]) < 2.5, r["final"]
     assert r["final"]["cy"] != pytest.approx(r["initial"]["cy"])      # cy moved: a corner observes it
     _never_worse(r)
+    walls = [g["wall_s"] for g in r["gate"]]                       # bench_starts' time to the first accept
+    assert walls[0] > 0 and walls == sorted(walls) and walls[-1] <= r["wall_s"]
 
 
 def test_replay_shared_euroc_camera_standing_still_moves_nothing(tmp_path):
