@@ -40,6 +40,7 @@ class WindowConfig:
     # system, then the poses and points re-fitted with K pinned (at most `k_inner_iterations`).
     k_steps: int = 6
     k_inner_iterations: int = 8
+    k_steps_max_sigma: float = 0.05  # only when K's focal is known to this (relative 1-sigma); each step <= 3 sigma
     # Landmark prior sigma relative to its learned depth; 0 = none (the default: the scale is held by one distance
     # factor instead, so a depth net that is wrong on these roads cannot bend the geometry).
     depth_prior_rel: float = 0.0
@@ -428,6 +429,14 @@ class WindowBundle:
         Newton step for K. A step is kept only when it lowers the joint cost (halved up to twice otherwise)."""
         cfg = self.config
         cost = graph.error(values)
+        try:    # K's marginal 1-sigma (unit noise): where the data barely observes K, a GN step is unbounded
+            cov = np.linalg.inv(graph.linearize(values).marginal([KEY_K(0)], gtsam.EliminateQR).hessian()[0])
+            sig = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+        except (RuntimeError, np.linalg.LinAlgError):
+            return values
+        fx = values.atCal3_S2(KEY_K(0)).fx()
+        if not np.all(np.isfinite(sig)) or sig[0] > cfg.k_steps_max_sigma * fx:
+            return values      # (measured: on the straight real KITTI frames the steps ran K off and lost tracks)
         for _ in range(cfg.k_steps):
             if self.pause is not None:
                 self.pause()
@@ -437,6 +446,8 @@ class WindowBundle:
                 break
             if not np.all(np.isfinite(dk)) or float(np.abs(dk).max()) < 0.05:
                 break
+            free = sig > 1e-4              # skew and held parameters are pinned by priors
+            dk = dk * min(1.0, float(np.min(3.0 * sig[free] / np.maximum(np.abs(dk[free]), 1e-12))))
             cal = values.atCal3_S2(KEY_K(0))
             for t in (1.0, 0.5, 0.25):
                 k_new = cal.retract(t * dk)
