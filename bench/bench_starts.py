@@ -100,7 +100,8 @@ def main() -> int:
     commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
     doc = {"commit": commit, "command": "python bench/bench_starts.py " + " ".join(sys.argv[1:]),
            "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "machine": cpu_model(),
-           "loadavg": os.getloadavg(), "seed": args.seed, "motion": args.motion, "frames": args.frames, "size": [1242, 375],
+           "loadavg": os.getloadavg(), "seed": args.seed, "motion": args.motion, "frames": args.frames,
+           "size": [1242, 375],
            "truth": truth, "published_spread": spread, "rows": rows}
     Path(args.out).write_text(json.dumps(doc, indent=1) + "\n")
     print(json.dumps({"published_spread": spread}))

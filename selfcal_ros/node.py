@@ -64,7 +64,7 @@ class FrameQueue:
     """Bounded FIFO of decoded frames between the image callback and the ingest thread; when full the *oldest*
     frame is dropped (the newest motion matters most) and counted. `wait_idle` lets the worker give way to the
     ingest: the solver holds the GIL inside each call into GTSAM, and an image thread that waits there each time
-    it releases the GIL (cv2, torch) fell behind a 10 Hz stream (measured: 7-18 of 60 frames dropped)."""
+    it releases the GIL (cv2, torch) fell behind a 10 Hz stream (measured: ingest p90 185 ms, 17.8 ms with it)."""
 
     def __init__(self, size: int) -> None:
         self.items: deque = deque()

@@ -20,6 +20,7 @@ MAX_HEADING_DEG = 10.0        # S-curve amplitude; with the lateral feedback it 
 # samples the same arc more densely (slower), a shorter one turns less.
 CORNER_RATE_DEG, CORNER_TOTAL_DEG, CORNER_SPEED_M, CORNER_START_X = 2.0, 98.0, 0.35, 5.0
 
+
 def rot_x(a: float) -> np.ndarray:
     c, s = np.cos(a), np.sin(a)
     return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
@@ -60,7 +61,8 @@ def make_trajectory(motion: str, frames: int, rng: np.random.Generator, pitch_ro
     Returns (poses (N, 4, 4) float64 T_world_cam, labels list[str] of length N). turns: yaw rate magnitude in
     YAW_RATE_DEG with its sign flipped to keep heading within +-MAX_HEADING_DEG (an S-curve); pitch and roll move
     by 0.6-1.0 x `pitch_roll` deg/frame and reverse at a small bound, like a car body on its springs (oscillating,
-    never drifting). corner: one turn of up to CORNER_TOTAL_DEG with the same pitch/roll. straight: translation along the camera's own z axis only. stationary: nothing moves."""
+    never drifting). corner: one turn of up to CORNER_TOTAL_DEG with the same pitch/roll. straight: translation
+    along the camera's own z axis only. stationary: nothing moves."""
     labels = segment_labels(motion, frames, rng)
     yaw = pitch = roll = 0.0
     pos = np.zeros(3)
