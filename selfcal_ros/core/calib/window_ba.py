@@ -81,7 +81,7 @@ def _optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, iteration
             pause()
         opt.iterate()
         new = opt.error()
-        if not math.isfinite(new) or gtsam.checkConvergence(params, err, new) or opt.lambda_() >= 1e5:
+        if not math.isfinite(new) or gtsam.checkConvergence(params, err, new):
             break
         err = new
     return opt.values()
@@ -429,8 +429,9 @@ class WindowBundle:
         Newton step for K. A step is kept only when it lowers the joint cost (halved up to twice otherwise)."""
         cfg = self.config
         cost = graph.error(values)
+        lin = graph.linearize(values)
         try:    # K's marginal 1-sigma (unit noise): where the data barely observes K, a GN step is unbounded
-            cov = np.linalg.inv(graph.linearize(values).marginal([KEY_K(0)], gtsam.EliminateQR).hessian()[0])
+            cov = np.linalg.inv(lin.marginal([KEY_K(0)], gtsam.EliminateQR).hessian()[0])
             sig = np.sqrt(np.clip(np.diag(cov), 0.0, None))
         except (RuntimeError, np.linalg.LinAlgError):
             return values
@@ -441,9 +442,11 @@ class WindowBundle:
             if self.pause is not None:
                 self.pause()
             try:
-                dk = graph.linearize(values).optimize(gtsam.EliminateQR).at(KEY_K(0))
+                lin = lin if lin is not None else graph.linearize(values)
+                dk = lin.optimize(gtsam.EliminateQR).at(KEY_K(0))
             except RuntimeError:     # indeterminate even with QR: keep the joint solve's K
                 break
+            lin = None              # the next step linearises at the values this one moves to
             if not np.all(np.isfinite(dk)) or float(np.abs(dk).max()) < 0.05:
                 break
             free = sig > 1e-4              # skew and held parameters are pinned by priors

@@ -1,0 +1,84 @@
+"""The window estimator alone, round by round, on one synthetic sequence (or the shared KITTI frames): the probe
+behind the session-6 tables in bench/NOTES.md ("calibration steps", cy over a corner).
+
+No calibrator, no gate, no depth net: keyframes go straight into a WindowEstimator, the depth is a constant 15 m
+(it only sets the first pair's scale), and each round prints the candidate's error against the truth, its
+inflated 1-sigma, the landmarks, which parameters the evidence observes, the window rotation, and the held-out
+cost of the candidate, of the start and of the truth. The start is never updated (there is no gate).
+
+    python bench/window_probe.py --motion corner --N 51 --seed 0 --W 1242 --H 375 --start 1.1 --dcx 12 --dcy -5
+"""
+from __future__ import annotations
+
+import argparse
+import glob
+import time
+from pathlib import Path
+
+import cv2
+import torch
+
+from selfcal_ros.core.calib.tracks import TrackerConfig, WindowTracker
+from selfcal_ros.core.calib.window_estimator import WindowEstimator
+from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.keyframes import Keyframe
+from selfcal_ros.data.synthetic import generate
+
+KITTI = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti_raw_2011_09_26_sfnd78"
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--motion", default="turns")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--W", type=int, default=640)
+    ap.add_argument("--H", type=int, default=192)
+    ap.add_argument("--N", type=int, default=60, help="frames (every one a keyframe)")
+    ap.add_argument("--start", type=float, default=1.15, help="start focal / true focal")
+    ap.add_argument("--dcx", type=float, default=0.0)
+    ap.add_argument("--dcy", type=float, default=0.0)
+    ap.add_argument("--every", type=int, default=3, help="a round every this many keyframes")
+    ap.add_argument("--track-age", type=int, default=8, help="TrackerConfig.max_track_age")
+    ap.add_argument("--corners", type=int, default=600, help="TrackerConfig.max_corners")
+    ap.add_argument("--kitti", action="store_true", help="the shared real KITTI frames instead (truth P_rect_02)")
+    a = ap.parse_args()
+    if a.kitti:
+        files = sorted(glob.glob(str(KITTI / "2011_09_26" / "*" / "image_02" / "data" / "*.png")))[:a.N]
+        images = [cv2.cvtColor(cv2.imread(f), cv2.COLOR_BGR2RGB) for f in files]
+        H, W = images[0].shape[:2]
+        truth = PinholeCamera(W, H, 721.5377, 721.5377, 609.5593, 172.8540)
+    else:
+        seq = generate(a.motion, a.N, a.seed, a.W, a.H)
+        images, K, W, H = seq.images, seq.K, a.W, a.H
+        truth = PinholeCamera(W, H, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+    start = PinholeCamera(W, H, truth.fx * a.start, truth.fy * a.start, truth.cx + a.dcx, truth.cy + a.dcy)
+    est = WindowEstimator()
+    est.tracker = WindowTracker(TrackerConfig(max_track_age=a.track_age, max_corners=a.corners), est.window)
+
+    def depth(x: torch.Tensor) -> torch.Tensor:
+        return torch.full((len(x), 1, x.shape[2], x.shape[3]), 15.0)
+
+    t0 = time.time()
+    for i, im in enumerate(images):
+        net = torch.from_numpy(cv2.resize(im, (320, 96))).permute(2, 0, 1).float() / 255
+        est.push(Keyframe(i, 0.1 * i, net, grey=cv2.cvtColor(im, cv2.COLOR_RGB2GRAY)))
+        if not ((i >= 4 and i % a.every == a.every - 1) or i == len(images) - 1):
+            continue
+        ev = est.run_round(start, depth)
+        if isinstance(ev, str):
+            print(i, ev)
+            continue
+        c, r, s = ev.candidate, ev.result, ev.sigma_px
+        print(f"kf {i} {ev.ms_per_keyframe:.0f}ms/kf fx {100 * (c.fx / truth.fx - 1):+.2f}% "
+              f"cx {c.cx - truth.cx:+.2f} cy {c.cy - truth.cy:+.2f} sig {100 * s['fx'] / c.fx:.2f}% "
+              f"{s['cx']:.2f} {s['cy']:.2f} lm {r.landmarks} rms {r.rms_px:.2f} "
+              f"obs {''.join(k for k, v in ev.observed.items() if v)} "
+              f"exc y{ev.excitation['yaw']:.1f}/p{ev.excitation['pitch']:.1f} "
+              f"AB c {est.held_out_cost(c):.4f} p {est.held_out_cost(start):.4f} t {est.held_out_cost(truth):.4f}",
+              flush=True)
+    print(f"total {time.time() - t0:.1f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
