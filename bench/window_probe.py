@@ -41,8 +41,19 @@ def main() -> int:
     ap.add_argument("--track-age", type=int, default=8, help="TrackerConfig.max_track_age")
     ap.add_argument("--corners", type=int, default=600, help="TrackerConfig.max_corners")
     ap.add_argument("--kitti", action="store_true", help="the shared real KITTI frames instead (truth P_rect_02)")
+    ap.add_argument("--kitti-rotated", type=float, default=None, metavar="YAW",
+                    help="the shared real KITTI frames through a +-YAW deg turn (bench_kitti_rotated.py)")
+    ap.add_argument("--rotate", type=float, default=None, metavar="YAW",
+                    help="synthetic frames through the same +-YAW deg turn as --kitti-rotated")
+    ap.add_argument("--no-crop", action="store_true", help="with --kitti-rotated: keep the black border")
     a = ap.parse_args()
-    if a.kitti:
+    if a.kitti_rotated is not None:
+        from bench_kitti_rotated import rotated_frames
+
+        images, K, _ = rotated_frames(a.N, a.kitti_rotated, crop=not a.no_crop)
+        H, W = images[0].shape[:2]
+        truth = PinholeCamera(W, H, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+    elif a.kitti:
         files = sorted(glob.glob(str(KITTI / "2011_09_26" / "*" / "image_02" / "data" / "*.png")))[:a.N]
         images = [cv2.cvtColor(cv2.imread(f), cv2.COLOR_BGR2RGB) for f in files]
         H, W = images[0].shape[:2]
@@ -50,6 +61,11 @@ def main() -> int:
     else:
         seq = generate(a.motion, a.N, a.seed, a.W, a.H)
         images, K, W, H = seq.images, seq.K, a.W, a.H
+        if a.rotate is not None:
+            from bench_kitti_rotated import rotate_frames
+
+            images, K, _ = rotate_frames(list(images), K, a.rotate)
+            H, W = images[0].shape[:2]
         truth = PinholeCamera(W, H, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
     start = PinholeCamera(W, H, truth.fx * a.start, truth.fy * a.start, truth.cx + a.dcx, truth.cy + a.dcy)
     est = WindowEstimator()

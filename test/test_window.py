@@ -239,20 +239,21 @@ def test_replay_with_movers_noise_and_exposure_at_kitti_size(tmp_path):
     _never_worse(r)
 
 
-def test_replay_corner_at_kitti_size_recalibrates_the_principal_point_too(tmp_path):
+def test_replay_corner_at_kitti_size_recalibrates_the_focal_and_cx_and_holds_cy(tmp_path):
     """A synthetic corner like the held-back real KITTI turn: one 98 deg turn in 51 frames at 1242x375, from a
-    10 % wrong nominal (fx +10 %, cx -12.2 px, cy +3.5 px). The turn observes cx and, past 45 deg, cy. Measured:
-    fx -0.54 %, cx -2.59 px, cy -0.02 px, 5 accepts, 55 s (bench/results/starts_corner.json has four other starts:
-    cx was 1.7-3.6 px low from each, the issue's bar with movers and noise is 3 px)."""
+    10 % wrong nominal (fx +10 %, cx -12.2 px, cy +3.5 px). The turn observes the focal and cx; with 1-3 deg of
+    pitch cy is not observed and keeps the nominal's value (the cross-axis rule is off: with movers and noise it
+    made cy worse than the nominal on two of three seeds, bench/NOTES.md session 7). Measured (session 6, cy then
+    free): fx -0.54 %, cx -2.59 px, 5 accepts, 55 s (bench/results/starts_corner.json has four other starts)."""
     bag = tmp_path / "c.mcap"
     out = run_cli("synth", str(bag), "--motion", "corner", "--frames", "51", "--nominal-error", "0.1", "--width",
                   "1242", "--height", "375")
     assert out.returncode == 0, out.stderr
     r = _replay(bag, tmp_path, _params(tmp_path))
     e = r["error"]
-    assert abs(r["initial_error"]["cy_px"]) > 3.0
-    assert abs(e["fx_pct"]) < 1.0 and abs(e["cx_px"]) < 3.0 and abs(e["cy_px"]) < 3.0, r["final"]
-    assert r["final"]["cy"] != pytest.approx(r["initial"]["cy"])      # cy moved: a corner observes it
+    assert abs(e["fx_pct"]) < 1.0 and abs(e["cx_px"]) < 3.0, r["final"]
+    assert abs(r["initial_error"]["cx_px"]) > 10.0 and r["final"]["cx"] != pytest.approx(r["initial"]["cx"])
+    assert r["final"]["cy"] == pytest.approx(r["initial"]["cy"])      # cy held: 1-3 deg of pitch do not observe it
     _never_worse(r)
     walls = [g["wall_s"] for g in r["gate"]]                       # bench_starts' time to the first accept
     assert walls[0] > 0 and walls == sorted(walls) and walls[-1] <= r["wall_s"]
