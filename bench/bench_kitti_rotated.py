@@ -11,7 +11,8 @@ The clip (frames 0-50, where the car still moves): yaw ramps from -yaw to +yaw (
 a frame), pitch and roll are slow sinusoids (default 1.5 and 1.0 deg). Each start of bench_starts.STARTS is
 replayed through `selfcal replay` with launch_configs/kitti.yaml; with --colmap, COLMAP runs on the same frames.
 
-    python bench/bench_kitti_rotated.py [--yaw 12] [--no-crop] [--pitch 1.5] [--roll 1.0] [--frames 51] [--colmap] [--out F]
+    python bench/bench_kitti_rotated.py [--yaw 12] [--no-crop] [--pitch 1.5] [--roll 1.0] [--frames 51] [--colmap]
+                                        [--starts 0,1,2,3] [--out F]
 """
 from __future__ import annotations
 
@@ -30,11 +31,10 @@ import cv2
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-BIN = Path(sys.executable).parent
 KITTI = REPO.parent / "shared" / "data" / "kitti_raw_2011_09_26_sfnd78"
 K_TRUE = np.array([[721.5377, 0.0, 609.5593], [0.0, 721.5377, 172.8540], [0.0, 0.0, 1.0]])
 sys.path.insert(0, str(REPO / "bench"))
-from bench_starts import STARTS  # noqa: E402
+from bench_starts import STARTS, _replay  # noqa: E402
 from colmap import run_colmap  # noqa: E402
 from measure import cpu_model  # noqa: E402
 
@@ -112,15 +112,6 @@ def _bag(images: list[np.ndarray], Kn: np.ndarray, K: np.ndarray, path: Path) ->
                               frame_id="camera_color_left", overwrite=True)
 
 
-def _replay(bag: Path, report: Path) -> tuple[dict, float]:
-    t0 = time.perf_counter()
-    out = subprocess.run([str(BIN / "selfcal"), "replay", str(bag), "--report", str(report), "-q", "--device", "cpu",
-                          "--params", str(REPO / "launch_configs" / "kitti.yaml")], capture_output=True, text=True)
-    if out.returncode != 0:
-        raise RuntimeError(out.stderr[-2000:])
-    return json.loads(report.read_text()), time.perf_counter() - t0
-
-
 def _hold_classes(gate: list[dict]) -> dict[str, int]:
     """Rounds per hold reason, by the reason's class ("hold: uncertain, 1-sigma ..." -> "uncertain")."""
     out: dict[str, int] = {}
@@ -168,7 +159,7 @@ def main() -> int:
             Kn[1, 1] *= s
             Kn[0, 2] += dcx
             Kn[1, 2] += dcy
-            r, wall = _replay(_bag(images, Kn, K, tmp / f"s{i}.mcap"), tmp / f"s{i}.json")
+            r, wall = _replay(_bag(images, Kn, K, tmp / f"s{i}.mcap"), tmp / f"s{i}.json", "kitti.yaml")
             accepted = [g for g in r["gate"] if g["accepted"]]
             nominal_err = {"fx_pct": 100 * (s - 1), "cx_px": dcx, "cy_px": dcy}
             row = {"start": {"f_scale": s, "dcx_px": dcx, "dcy_px": dcy}, "nominal_error": nominal_err,
@@ -179,7 +170,7 @@ def main() -> int:
                                "best_candidate_sigma_rounds": _confident_rounds(r["gate"], truth)}}
             if args.colmap:
                 nominal = {"fx": Kn[0, 0], "fy": Kn[1, 1], "cx": Kn[0, 2], "cy": Kn[1, 2]}
-                c = run_colmap(images, nominal, truth, tmp / f"colmap_{i}", timeout_s=900.0, threads=2)
+                c = run_colmap(np.stack(images), nominal, truth, tmp / f"colmap_{i}", timeout_s=900.0, threads=2)
                 row["colmap"] = {"error": c.get("error"), "wall_s": round(c.get("wall_s", float("nan")), 1),
                                  "produced_calibration": c.get("produced_calibration")}
             print(json.dumps(row), flush=True)
@@ -188,7 +179,8 @@ def main() -> int:
     doc = {"commit": commit, "command": "python bench/bench_kitti_rotated.py " + " ".join(sys.argv[1:]),
            "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "machine": cpu_model(),
            "loadavg": os.getloadavg(), "frames": args.frames, "yaw_total_deg": float(yaw[-1] - yaw[0]),
-           "pitch_deg": args.pitch, "roll_deg": args.roll, "size": [images[0].shape[1], images[0].shape[0]], "truth": truth, "rows": rows}
+           "pitch_deg": args.pitch, "roll_deg": args.roll, "size": [images[0].shape[1], images[0].shape[0]],
+           "truth": truth, "rows": rows}
     Path(args.out).write_text(json.dumps(doc, indent=1) + "\n")
     print(f"wrote {args.out}")
     return 0
