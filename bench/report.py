@@ -429,7 +429,9 @@ def render(results: Path, compare_path: Path | None = None) -> str:
             continue
         other = _load(path)
         if other is not None:
-            script = f"bench/bench_{path.stem}.py"
+            # the command a results file records is what made it; the script name is only a guess
+            script = (other.get("command") if isinstance(other, dict) and other.get("command")
+                      else f"bench/bench_{path.stem}.py")
             lines += [""] + generic_section(other, f"{path.stem} benchmark", f"bench/results/{path.name}", script)
     return "\n".join(lines).rstrip() + "\n"
 
