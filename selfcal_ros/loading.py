@@ -14,6 +14,7 @@ import torch
 
 from selfcal_ros.assets_path import default_model_path
 from selfcal_ros.core.calibrator import Camera, CalibratorConfig, DepthFn, OnlineCalibrator
+from selfcal_ros.core.distortion import LensDistortion
 from selfcal_ros.errors import UserError
 
 
@@ -62,11 +63,13 @@ def load_model(params: dict[str, Any]) -> LoadedModel:
 
 
 def calibrator_from_params(params: dict[str, Any], nominal: Camera, start: Camera | None = None,
-                           loaded: LoadedModel | None = None) -> OnlineCalibrator:
-    """The calibrator that the node and `selfcal replay` both run, configured from the parameter table."""
+                           loaded: LoadedModel | None = None, distortion: LensDistortion | None = None
+                           ) -> OnlineCalibrator:
+    """The calibrator that the node and `selfcal replay` both run, configured from the parameter table;
+    distortion: the nominal CameraInfo's lens (held)."""
     loaded = loaded or load_model(params)
     return OnlineCalibrator(loaded.model, nominal, CalibratorConfig.from_params(params), start=start,
-                            device=loaded.device, depth_fn=loaded.depth_fn)
+                            device=loaded.device, depth_fn=loaded.depth_fn, distortion=distortion)
 
 
 __all__ = ["LoadedModel", "calibrator_from_params", "load_model", "resolve_device"]

@@ -331,11 +331,14 @@ class RecalibratorNode(Node):
             self._log_throttled("warning", f"ignoring nominal camera_info: {e}")
             return
         with self._lock:
-            if self.nominal == cam:
+            same_lens = self._lens(self.nominal_info) == self._lens(info)
+            if self.nominal == cam and same_lens:
                 return
             first = self.nominal is None
             self.nominal, self.nominal_info = cam, info
             if self.calibrator is not None:
+                if not same_lens:
+                    self._set_lens(info)
                 self.calibrator.set_nominal(cam)
                 self.get_logger().info(f"nominal camera_info changed: {_fmt(cam)} (bounds follow it)")
                 return
@@ -356,9 +359,9 @@ class RecalibratorNode(Node):
         model = self.params["camera_model"]
         if model == "pinhole":
             if info.get("distortion_model") == EQUIDISTANT:
-                self._log_throttled("warning", f"camera_info is {EQUIDISTANT} (a fisheye) but camera_model is "
-                                               "pinhole: its K is learned as a pinhole K; set camera_model ucm, eucm "
-                                               "or ds")
+                raise UserError(f"camera_info is {EQUIDISTANT} (a fisheye) but camera_model is pinhole; set "
+                                "camera_model ucm, eucm or ds")
+            self._lens(info)               # a D the pinhole path cannot hold is refused here, in one line
             return PinholeCamera.from_camera_info(info)
         key = (info.get("width"), info.get("height"), info.get("distortion_model"), tuple(info.get("k") or ()),
                tuple(info.get("d") or ()))
@@ -447,7 +450,7 @@ class RecalibratorNode(Node):
             if nominal is None or self.loaded is None:
                 return False
         # Built outside the lock: it takes ~0.5 s, and executor callbacks (camera_info, services) take the lock.
-        cal = calibrator_from_params(self.params, nominal, start, self.loaded)
+        cal = calibrator_from_params(self.params, nominal, start, self.loaded, distortion=self._lens())
         cal.window.pause = lambda: self.queue.wait_idle(PAUSE_FOR_IMAGES_S)   # images first, then the solve
         with self._lock:
             if self.nominal is not None and self.nominal != nominal:
@@ -573,6 +576,22 @@ class RecalibratorNode(Node):
             self.get_logger().debug(f"round {est.round}: {est.reason}")
 
     # -- output ----------------------------------------------------------------------------------------------
+    def _lens(self, info: dict | None = None):
+        """The LensDistortion of `info` (default: the nominal's), None for none or a fisheye camera_model."""
+        from selfcal_ros.core.distortion import LensDistortion
+
+        info = self.nominal_info if info is None else info
+        if not info or self.params["camera_model"] != "pinhole":
+            return None
+        return LensDistortion.from_camera_info(info)
+
+    def _set_lens(self, info: dict) -> None:
+        """A new nominal D reaches the running calibrator (a one-line warning if its estimator cannot hold it)."""
+        try:
+            self.calibrator.set_distortion(self._lens(info))
+        except UserError as e:
+            self._log_throttled("warning", f"distortion not applied: {e}")
+
     def _distortion(self) -> tuple[list[float], str]:
         info = self.nominal_info or {}
         return list(info.get("d") or [0.0] * 5), str(info.get("distortion_model") or "plumb_bob")
@@ -713,6 +732,7 @@ class RecalibratorNode(Node):
         with self._lock:
             self.nominal_info = info
             if self.calibrator is not None:
+                self._set_lens(info)
                 self.calibrator.set_reference(cam)
             else:
                 self.start_camera = cam

@@ -60,6 +60,7 @@ def replay(bag: str | Path, params: dict[str, Any], log: Callable[[str], None] |
     """Run the calibrator over `bag` with node parameters `params` -> report dict (DESIGN.md §3 schema)."""
     import torch
 
+    from selfcal_ros.core.distortion import LensDistortion
     from selfcal_ros.data.bags import INFO_TOPIC, TRUTH_TOPIC, read_camera_info, read_frames
     from selfcal_ros.loading import calibrator_from_params
 
@@ -75,7 +76,8 @@ def replay(bag: str | Path, params: dict[str, Any], log: Callable[[str], None] |
     if log and isinstance(nominal, FisheyeCamera):
         log(f"nominal {EQUIDISTANT} camera_info converted to {camera_model}: "
             + " ".join(f"{k} {v:.4f}" for k, v in nominal.as_dict().items()) + f" (fit RMS {nominal.fit_rms_px:.3f} px)")
-    cal = calibrator_from_params(params, nominal)
+    lens = LensDistortion.from_camera_info(info) if camera_model == "pinhole" else None
+    cal = calibrator_from_params(params, nominal, distortion=lens)
     per_round, idle = params["keyframes_per_round"], params["idle_rounds"]
     published: list[dict[str, Any]] = []
     gate: list[dict[str, Any]] = []
@@ -132,7 +134,9 @@ def replay(bag: str | Path, params: dict[str, Any], log: Callable[[str], None] |
             "published": published, "gate": gate, "events": events,
             "camera_model": camera_model,
             "nominal_fit_rms_px": getattr(nominal, "fit_rms_px", None),   # equidistant -> model conversion
-            "equidistant": _equidistant(final)}
+            "equidistant": _equidistant(final),
+            # what the node publishes with the K: the nominal's D, held (pinhole)
+            "distortion": ({"model": lens.model, "d": list(lens.coeffs)} if lens else None)}
 
 
 def write_report(report: dict[str, Any], path: str | Path) -> None:

@@ -248,9 +248,12 @@ def main() -> None:
         watch(node, sys.argv[2], float(sys.argv[3]))
     elif cmd == "stream":
         stream(node, int(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5]))
-    elif cmd == "set":
+    elif cmd == "set":          # set W H FX FY CX CY [DISTORTION_MODEL D1 D2 ...]
         w, h, *k = [float(x) for x in sys.argv[2:8]]
-        call(node, SetCameraInfo, "/set_camera_info", SetCameraInfo.Request(camera_info=info_msg(int(w), int(h), *k)))
+        msg = info_msg(int(w), int(h), *k)
+        if len(sys.argv) > 8:
+            msg.distortion_model, msg.d = sys.argv[8], [float(x) for x in sys.argv[9:]]
+        call(node, SetCameraInfo, "/set_camera_info", SetCameraInfo.Request(camera_info=msg))
     node.destroy_node()
     rclpy.shutdown()
 

@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import yaml
 
 from conftest import BIN, REPO, wait_for
 from selfcal_ros.core.camera import PinholeCamera
@@ -89,15 +90,28 @@ def test_restart_resumes_saved_k_and_set_camera_info_replaces_reference(ros_env,
         assert res["success"], res
         listener.wait_k(800.0)
         assert PinholeCamera.load_yaml(calib) == PinholeCamera(1280, 384, 800.0, 790.0, 640.0, 190.0)
-        # An invalid external calibration is refused, the reference stays.
+        # An invalid external calibration is refused, the reference stays; so is a lens model the pinhole path
+        # cannot hold, in one line.
         res = call(ros_env, "set", "1280", "384", "0.0", "790.0", "640.0", "190.0")
         assert not res["success"] and "refused" in res["message"]
+        res = call(ros_env, "set", "1280", "384", "800.0", "790.0", "640.0", "190.0", "fov", "0.9")
+        assert not res["success"] and "'fov' is not supported" in res["message"] and "\n" not in res["message"]
+        # A plumb_bob reference: K and D published together, and persisted with its D.
+        d = ["-0.28", "0.07", "0.0002", "-0.0001", "0.0"]
+        seen = len(listener.infos())
+        res = call(ros_env, "set", "1280", "384", "800.0", "790.0", "640.0", "190.0", "plumb_bob", *d)
+        assert res["success"], res
+        info = listener.wait_k(800.0, after=seen)
+        assert info["d"] == pytest.approx([float(x) for x in d])
+        saved_d = yaml.safe_load(calib.read_text())["distortion_coefficients"]["data"]
+        assert saved_d == pytest.approx([float(x) for x in d])
     finally:
         node.stop()
     seen = len(listener.infos())
     node = Node(ros_env, calib, tiny_model)
     try:
-        listener.wait_k(800.0, after=seen)     # the restarted node resumes the external reference
+        info = listener.wait_k(800.0, after=seen)     # the restarted node resumes the external reference, D too
+        assert info["d"] == pytest.approx([float(x) for x in d])
     finally:
         node.stop()
         listener.stop()

@@ -260,11 +260,11 @@ def test_replay_corner_at_kitti_size_recalibrates_the_focal_and_cx_and_holds_cy(
 
 
 def test_replay_shared_euroc_camera_standing_still_moves_nothing(tmp_path):
-    """95 real EuRoC frames (752x480 grey, undistorted to an exact pinhole), a drone standing still (1.8 px of
-    image motion over the clip), from a 10 % wrong nominal. With the default keyframe rule no frame moves enough to
-    make a keyframe; with every frame forced to be one (min_keyframe_motion_px 0) the window's rounds run on real
-    sensor noise and vibration and hold: without translation no track has the parallax to be triangulated.
-    Either way nothing is published."""
+    """95 real EuRoC frames (752x480 grey), a drone standing still (1.8 px of image motion over the clip), from a
+    10 % wrong nominal. With the default keyframe rule no frame of the undistorted clip moves enough to make a
+    keyframe; with every frame forced to be one (min_keyframe_motion_px 0), on the raw frames through the real lens,
+    the window's rounds run on real sensor noise and vibration and hold: without translation no track has the
+    parallax to be triangulated. Either way nothing is published."""
     drive = REPO.parent / "shared" / "data" / "euroc_v101_micro" / "2014_06_25" / "2014_06_25_drive_0001_sync"
     if not drive.is_dir():
         pytest.skip(f"shared EuRoC frames not found at {drive}")
@@ -278,7 +278,13 @@ def test_replay_shared_euroc_camera_standing_still_moves_nothing(tmp_path):
     doc = yaml.safe_load(params.read_text())
     doc["recalibrator"]["ros__parameters"]["min_keyframe_motion_px"] = 0.0
     params.write_text(yaml.safe_dump(doc))
-    r = _replay(bag, tmp_path, params)
+    # Forced keyframes on the raw frames through the real lens (K_00, plumb_bob D_00, k1 -0.283): the D is held
+    # and is what goes out with the K.
+    raw = tmp_path / "euroc_raw.mcap"
+    out = run_cli("kitti2bag", str(drive), str(raw), "--camera", "0", "--nominal-error", "0.1", "--raw")
+    assert out.returncode == 0 and "plumb_bob D -0.283408" in out.stdout, out.stdout + out.stderr
+    r = _replay(raw, tmp_path, params)
+    assert r["distortion"]["model"] == "plumb_bob" and r["distortion"]["d"][0] == pytest.approx(-0.2834081)
     assert len(r["gate"]) >= 10
     assert not any(g["accepted"] for g in r["gate"])
     assert all("no parallax" in g["reason"] or "not observable" in g["reason"] for g in r["gate"]), \

@@ -17,6 +17,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--nominal-error", type=float, default=0.0, metavar="E",
                    help="/camera/camera_info K off by this fraction per parameter (default 0)")
     p.add_argument("--seed", type=int, default=0, help="seed of the nominal-error directions (default 0)")
+    p.add_argument("--raw", action="store_true",
+                   help="the raw, distorted frames (raw_distorted_0N/ or image_0N/) with K_0N and plumb_bob D_0N "
+                   "in both camera_info topics, instead of the rectified ones with P_rect_0N")
     p.add_argument("--frame-id", default=None, help="header frame_id (default: KITTI camera name)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output bag")
     p.set_defaults(func=run)
@@ -32,11 +35,11 @@ def run(args: argparse.Namespace) -> int:
 
     if not 0 <= args.nominal_error < 1:
         raise UserError(f"--nominal-error must be in [0, 1), got {args.nominal_error}")
-    drive = load_drive(args.drive, args.camera)
+    drive = load_drive(args.drive, args.camera, raw=args.raw)
     frame_id = args.frame_id or drive.frame_id
-    truth = camera_info_dict(drive.K, drive.width, drive.height, frame_id)
+    truth = camera_info_dict(drive.K, drive.width, drive.height, frame_id, drive.d)
     nominal = camera_info_dict(perturb_K(drive.K, args.nominal_error, args.seed), drive.width, drive.height,
-                               frame_id)
+                               frame_id, drive.d)     # a wrong K, the lens' D held
 
     def frames():
         for stamp, image in tqdm(zip(drive.stamps_ns, drive.images()), total=len(drive), desc="kitti2bag",
@@ -51,5 +54,6 @@ def run(args: argparse.Namespace) -> int:
                              overwrite=args.overwrite)
     K = drive.K
     print(f"wrote {out}: {len(drive)} frames {drive.width}x{drive.height} from camera {drive.camera}, "
-          f"fx={K[0, 0]:.4f} fy={K[1, 1]:.4f} cx={K[0, 2]:.4f} cy={K[1, 2]:.4f}")
+          f"fx={K[0, 0]:.4f} fy={K[1, 1]:.4f} cx={K[0, 2]:.4f} cy={K[1, 2]:.4f}"
+          + (f", plumb_bob D {' '.join(f'{x:g}' for x in drive.d)}" if drive.d else ""))
     return 0

@@ -52,6 +52,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--blur", type=float, default=0.0, metavar="PX",
                    help="motion blur: a PX pixels long line kernel along the rotational image motion, "
                    "horizontal without rotation (default 0)")
+    p.add_argument("--distortion", choices=("none", "plumb_bob"), default="none",
+                   help="lens distortion of a pinhole camera: raw, distorted frames, with the true D in both "
+                   "camera_info topics (default none)")
+    for name, what in (("k1", "radial"), ("k2", "radial"), ("p1", "tangential"), ("p2", "tangential"),
+                       ("k3", "radial")):
+        p.add_argument(f"--{name}", type=float, default=0.0, help=f"plumb_bob {what} coefficient (default 0)")
     p.add_argument("--format", choices=("bag", "kitti"), default="bag", help="output format (default bag)")
     p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap", help="bag storage (default mcap)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output bag")
@@ -64,6 +70,7 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
     from tqdm import tqdm
 
+    from selfcal_ros.core.distortion import LensDistortion
     from selfcal_ros.data.bags import write_sequence_bag
     from selfcal_ros.data.synthetic import FRAME_ID, SyntheticRenderer, SyntheticSequence, write_kitti
     from selfcal_ros.errors import UserError
@@ -79,11 +86,18 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("--beta is a parameter of --camera-model eucm only")
     if args.xi is not None and args.camera_model != "ds":
         raise UserError("--xi is a parameter of --camera-model ds only")
+    d = [args.k1, args.k2, args.p1, args.p2, args.k3]
+    if args.distortion == "none" and any(d):
+        raise UserError("--k1/--k2/--p1/--p2/--k3 need --distortion plumb_bob")
+    lens = LensDistortion.from_camera_info({"distortion_model": "plumb_bob", "d": d}) \
+        if args.distortion == "plumb_bob" else None
+    if args.distortion == "plumb_bob" and (lens is None or args.format != "bag"):
+        raise UserError("--distortion plumb_bob needs a non-zero --k1 ... and --format bag")
     try:
         r = SyntheticRenderer(args.motion, args.frames, args.seed, width, height, args.fx, args.fy,
                               args.cx, args.cy, args.pitch_roll, args.nominal_error, args.camera_model,
                               args.alpha, args.beta, args.xi, args.fov, args.movers, args.noise, args.exposure,
-                              args.blur)
+                              args.blur, lens)
     except ValueError as e:
         raise UserError(str(e)) from None
     bar = tqdm(total=len(r), desc="synth", unit="frame", leave=False, disable=None)   # bar on a terminal only
@@ -117,4 +131,6 @@ def run(args: argparse.Namespace) -> int:
 def _realism(args: argparse.Namespace) -> str:
     """The realism options given, for the summary line ("" when none)."""
     on = [f"{k} {getattr(args, k):g}" for k in ("movers", "noise", "exposure", "blur") if getattr(args, k)]
+    if args.distortion != "none":
+        on.append(f"{args.distortion} D " + " ".join(f"{getattr(args, k):g}" for k in ("k1", "k2", "p1", "p2", "k3")))
     return f", {', '.join(on)}" if on else ""

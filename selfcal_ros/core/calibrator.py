@@ -32,7 +32,9 @@ from selfcal_ros.core.bundle import Tracks, bundle_adjust, track_triplet
 from selfcal_ros.core.camera import CameraModel, PinholeCamera, get_camera_model
 from selfcal_ros.core.fisheye_camera import FisheyeCamera, lens_mask_from_max
 from selfcal_ros.core.fisheye_pose import pnp_pose_model, rotation_rates_model
+from selfcal_ros.core.calib.window_ba import CalKind
 from selfcal_ros.core.calib.window_estimator import WindowEstimator
+from selfcal_ros.core.distortion import LensDistortion
 from selfcal_ros.core.gate import PARAM_NAMES, ConfidenceGate, GateConfig, GateDecision, HoldReason, observability
 from selfcal_ros.core.geometry import pixel_grid, pose_from_axisangle_translation, warp, warp_model
 from selfcal_ros.core.keyframes import (Keyframe, KeyframeSelector, Triplet, TripletBuffer, frame_problem,
@@ -194,7 +196,8 @@ class OnlineCalibrator:
 
     def __init__(self, model: torch.nn.Module, nominal: Camera, config: CalibratorConfig | None = None,
                  start: Camera | None = None, device: str | torch.device = "cpu",
-                 depth_fn: DepthFn | None = None) -> None:
+                 depth_fn: DepthFn | None = None, distortion: LensDistortion | None = None) -> None:
+        """distortion: the nominal's lens (CameraInfo D), held; the window estimator only."""
         cfg = config or CalibratorConfig()
         if cfg.net_width == 0 or cfg.net_height == 0:  # 0: the size the checkpoint was trained at
             mc = model.config
@@ -227,6 +230,7 @@ class OnlineCalibrator:
                                       min_rotation_deg=cfg.min_window_rotation_deg,
                                       max_sigma_focal=cfg.gate.max_uncertainty, max_sigma_px=cfg.max_sigma_px,
                                       aspect_tie=cfg.aspect_tie)
+        self.set_distortion(distortion)
         self.image_size: tuple[int, int] | None = None  # (width, height) of the incoming images
         self.published = start or nominal
         self._lock = threading.RLock()          # buffer and published K (held briefly)
@@ -311,6 +315,17 @@ class OnlineCalibrator:
         with self._lock:
             self.nominal = nominal
             self.gate.nominal = nominal
+
+    def set_distortion(self, distortion: LensDistortion | None) -> None:
+        """The lens D the raw images have, held while K is learned (None: an undistorted or rectified image).
+        UserError for an estimator that would ignore it: its K would be biased by the lens."""
+        if distortion is not None and self.estimator != "window":
+            raise UserError(f"camera_info has {distortion.model} distortion D, which only estimator window "
+                            f"models (estimator is {self.estimator}); use estimator auto or window")
+        if not CalKind.supports(distortion):
+            raise UserError(f"camera_info D {list(distortion.coeffs)} ({distortion.model}): the window estimator "
+                            "models plumb_bob with k3 = 0 only (GTSAM Cal3DS2: k1 k2 p1 p2)")
+        self.window.set_lens(distortion)
 
     def set_reference(self, camera: Camera) -> None:
         """An external calibration becomes the published K, the nominal the bounds refer to, and the start."""

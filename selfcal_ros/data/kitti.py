@@ -37,6 +37,7 @@ class KittiDrive:
     width: int
     height: int
     calib_path: Path
+    d: list[float] | None = None     # plumb_bob D_0N of the raw (unrectified) frames; None for rectified ones
 
     @property
     def colour(self) -> bool:
@@ -102,6 +103,20 @@ def camera_intrinsics(calib: dict[str, np.ndarray], camera: int,
         raise UserError(f"{source}: {key} has invalid focal lengths")
     size = calib.get(f"S_rect_0{camera}")
     return K, (int(round(size[0])), int(round(size[1]))) if size is not None and size.size == 2 else None
+
+
+def raw_intrinsics(calib: dict[str, np.ndarray], camera: int, source: str = "calib"
+                   ) -> tuple[np.ndarray, list[float], tuple[int, int] | None]:
+    """(K (3, 3), plumb_bob D (5), (width, height) from S_0N or None) of the raw, distorted `camera`: K_0N, D_0N."""
+    K, D = calib.get(f"K_0{camera}"), calib.get(f"D_0{camera}")
+    if K is None or K.size != 9 or D is None or D.size != 5:
+        raise UserError(f"{source}: raw frames need K_0{camera} (9 numbers) and D_0{camera} (5, plumb_bob)")
+    K = K.reshape(3, 3).copy()
+    if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0 or not np.all(np.isfinite(D)):
+        raise UserError(f"{source}: K_0{camera} / D_0{camera} are invalid")
+    size = calib.get(f"S_0{camera}")
+    return K, [float(x) for x in D], (int(round(size[0])), int(round(size[1]))) if size is not None and \
+        size.size == 2 else None
 
 
 def find_calib(drive_dir: Path) -> Path:
@@ -171,21 +186,30 @@ def _date_epoch_ns(drive_dir: Path) -> int:
     return FALLBACK_EPOCH_NS
 
 
-def load_drive(drive_dir: str | Path, camera: int = 2) -> KittiDrive:
-    """Index one camera of a KITTI raw drive (no images are decoded except the first, for its size)."""
+def load_drive(drive_dir: str | Path, camera: int = 2, raw: bool = False) -> KittiDrive:
+    """Index one camera of a KITTI raw drive (no images are decoded except the first, for its size).
+
+    raw: the unrectified, distorted frames (raw_distorted_0N/ when the drive has it, else image_0N/ as in KITTI's
+    unsynced extract) with K_0N and D_0N, instead of the rectified ones with P_rect_0N."""
     if camera not in FRAME_IDS:
         raise UserError(f"KITTI camera must be 0, 1, 2 or 3, got {camera}")
     drive = Path(drive_dir)
     if not drive.is_dir():
         raise UserError(f"KITTI drive folder not found: {drive}")
     cam_dir = drive / f"image_0{camera}"
+    if raw and (drive / f"raw_distorted_0{camera}").is_dir():
+        cam_dir = drive / f"raw_distorted_0{camera}"
     data_dir = cam_dir / "data"
     paths = sorted(p for p in data_dir.iterdir() if p.suffix.lower() in _IMAGE_EXT) if data_dir.is_dir() else []
     if not paths:
         have = sorted(p.name for p in drive.glob("image_0?") if (p / "data").is_dir())
         raise UserError(f"no images in {data_dir}" + (f" (cameras present: {', '.join(have)})" if have else ""))
     calib_path = find_calib(drive)
-    K, size = camera_intrinsics(read_calib(calib_path), camera, str(calib_path))
+    d = None
+    if raw:
+        K, d, size = raw_intrinsics(read_calib(calib_path), camera, str(calib_path))
+    else:
+        K, size = camera_intrinsics(read_calib(calib_path), camera, str(calib_path))
     first = load_image(paths[0], camera in (2, 3))
     h, w = first.shape[:2]
     if size is not None and size != (w, h):
@@ -198,7 +222,7 @@ def load_drive(drive_dir: str | Path, camera: int = 2) -> KittiDrive:
         stamps = stamps[:len(paths)]
     else:
         stamps = _date_epoch_ns(drive) + np.arange(len(paths), dtype=np.int64) * FRAME_PERIOD_NS
-    return KittiDrive(drive, camera, paths, stamps, K, w, h, calib_path)
+    return KittiDrive(drive, camera, paths, stamps, K, w, h, calib_path, d)
 
 
 # ---------------------------------------------------------------------------------------------- splits

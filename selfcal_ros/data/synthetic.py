@@ -60,6 +60,7 @@ class SyntheticSequence:
     valid: np.ndarray | None = None
     camera: Any = None               # FisheyeCamera (truth) for fisheye models
     camera_nominal: Any = None       # FisheyeCamera (what camera_info claims) for fisheye models
+    distortion: Any = None           # LensDistortion of a pinhole lens (truth and nominal D alike), None for none
 
     @property
     def width(self) -> int:
@@ -83,7 +84,15 @@ class SyntheticSequence:
         `equidistant` with K, D fitted to the native model over its field of view."""
         if self.camera_model != "pinhole":
             return _equidistant_info(self.camera_nominal if nominal else self.camera, frame_id)
-        return camera_info_dict(self.K_nominal if nominal else self.K, self.width, self.height, frame_id)
+        return _pinhole_info(self.K_nominal if nominal else self.K, self.width, self.height, frame_id,
+                             self.distortion)
+
+
+def _pinhole_info(K: np.ndarray, width: int, height: int, frame_id: str, distortion: Any) -> dict:
+    """CameraInfo plain data of a pinhole camera, with the lens' D when it has one."""
+    if distortion is None:
+        return camera_info_dict(K, width, height, frame_id)
+    return camera_info_dict(K, width, height, frame_id, list(distortion.coeffs), distortion.model)
 
 
 def default_K(width: int, height: int) -> np.ndarray:
@@ -215,7 +224,7 @@ class SyntheticRenderer:
                  pitch_roll: float = 0.3, nominal_error: float = 0.0, camera_model: str = "pinhole",
                  alpha: float | None = None, beta: float | None = None, xi: float | None = None,
                  fov_deg: float = 190.0, movers: int = 0, noise: float = 0.0, exposure: float = 0.0,
-                 blur: float = 0.0):
+                 blur: float = 0.0, distortion: Any = None):
         _check(motion, frames, width, height, pitch_roll, nominal_error)
         _check_effects(movers, noise, exposure, blur)
         if camera_model not in CAMERA_MODELS:
@@ -247,7 +256,17 @@ class SyntheticRenderer:
         z_hi = float(np.ceil((z.max() + BACKDROP_M + 20) / 50) * 50)
         self.seed, self.noise, self.exposure, self.blur = int(seed), float(noise), float(exposure), float(blur)
         self.movers = make_movers(int(seed), int(movers), np.arange(frames) / FRAME_RATE_HZ, z) if movers else None
-        if camera_model == "pinhole":
+        if distortion is not None and camera_model != "pinhole":
+            raise ValueError("a plumb_bob / rational_polynomial lens is for camera_model pinhole")
+        self.distortion = distortion
+        if camera_model == "pinhole" and distortion is not None:
+            # The lens' own rays per raw pixel; boxes (movers) are bounded through its projection (which bounds
+            # them while the lens' radial profile is monotonic over the view, as for k1 -0.28, k2 0.07).
+            K = self.K
+            self.renderer = StreetRenderer(_layout(int(seed), z_lo, z_hi), K, width, height,
+                                           rays=distortion.rays(K, width, height),
+                                           project=lambda X: distortion.project(X.T, K).T, movers=self.movers)
+        elif camera_model == "pinhole":
             self.renderer = StreetRenderer(_layout(int(seed), z_lo, z_hi), self.K, width, height,
                                            movers=self.movers)
         else:
@@ -287,7 +306,8 @@ class SyntheticRenderer:
         """CameraInfo plain data of the nominal or true camera (fisheye: its equidistant fit)."""
         if self.camera_model != "pinhole":
             return _equidistant_info(self.camera_nominal if nominal else self.camera, frame_id)
-        return camera_info_dict(self.K_nominal if nominal else self.K, self.width, self.height, frame_id)
+        return _pinhole_info(self.K_nominal if nominal else self.K, self.width, self.height, frame_id,
+                             self.distortion)
 
     def frames(self) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
         for i in range(len(self)):
@@ -299,21 +319,22 @@ def generate(motion: str = "turns", frames: int = 40, seed: int = 0, width: int 
              pitch_roll: float = 0.3, nominal_error: float = 0.0, camera_model: str = "pinhole",
              alpha: float | None = None, beta: float | None = None, xi: float | None = None,
              fov_deg: float = 190.0, movers: int = 0, noise: float = 0.0, exposure: float = 0.0,
-             blur: float = 0.0) -> SyntheticSequence:
+             blur: float = 0.0, distortion: Any = None) -> SyntheticSequence:
     """Render a whole sequence into memory (N x H x W x 3 bytes + 4 N H W bytes of depth).
 
     camera_model pinhole | ucm | eucm | ds; alpha, beta, xi, fov_deg: fisheye shape and lens field of view
     (defaults: FisheyeCamera.default, a 190 degree lens across the image width); movers, noise, exposure, blur: the
-    realism options of SyntheticRenderer (0 = off)."""
+    realism options of SyntheticRenderer (0 = off); distortion: a LensDistortion for a pinhole lens (raw, distorted
+    frames; the depth is z-depth along each raw pixel's ray)."""
     r = SyntheticRenderer(motion, frames, seed, width, height, fx, fy, cx, cy, pitch_roll, nominal_error,
-                          camera_model, alpha, beta, xi, fov_deg, movers, noise, exposure, blur)
+                          camera_model, alpha, beta, xi, fov_deg, movers, noise, exposure, blur, distortion)
     images = np.empty((frames, height, width, 3), np.uint8)
     depth = np.empty((frames, height, width), np.float32)
     for i in range(frames):
         images[i], depth[i] = r.render(i)
     return SyntheticSequence(images, depth, r.poses, r.K, r.K_nominal, r.stamps_ns / 1e9,
                              motion, list(r.labels), r.stamps_ns.copy(), camera_model, r.valid,
-                             r.camera, r.camera_nominal)
+                             r.camera, r.camera_nominal, r.distortion)
 
 
 def write_bag(seq: SyntheticSequence, path: str | Path, storage: str = "mcap", overwrite: bool = False) -> Path:

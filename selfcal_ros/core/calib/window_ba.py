@@ -2,7 +2,8 @@
 
 Each round re-solves the window the tracker holds (its newest `window` keyframes), warm-started from the previous
 round's poses, points and K, with GTSAM's Levenberg-Marquardt:
-- GeneralSFMFactor2Cal3_S2 per observation (pose, landmark, calibration), Huber-robust at `huber_px`;
+- GeneralSFMFactor2Cal3_S2 per observation (pose, landmark, calibration), Huber-robust at `huber_px`
+  (Cal3DS2 with the lens' D held, for raw frames through a plumb_bob lens: `CalKind`);
 - the gauge: the window's first training pose is held by a tight prior, and the scale by one factor on its
   distance to the farthest keyframe (optionally, weak priors put each landmark near its learned depth instead);
 - skew held at 0 by a prior; with the aspect tie, fy = aspect x fx by a stiff custom factor (one focal);
@@ -26,6 +27,7 @@ from gtsam.symbol_shorthand import K as KEY_K, L, X
 
 from selfcal_ros.core.calib.tracks import FrameTracks, WindowTracker
 from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.distortion import LensDistortion
 
 DepthAt = Callable[[int, np.ndarray], np.ndarray]   # (keyframe, (N, 2) tracking pixels) -> (N,) depth, NaN unknown
 PARAMS = ("fx", "fy", "cx", "cy")
@@ -87,20 +89,70 @@ def _optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, iteration
     return opt.values()
 
 
-def _cal(cam: PinholeCamera) -> gtsam.Cal3_S2:
-    return gtsam.Cal3_S2(cam.fx, cam.fy, 0.0, cam.cx, cam.cy)
+@dataclass(frozen=True)
+class CalKind:
+    """The calibration variable of the window: GTSAM's Cal3_S2 for an undistorted image, Cal3DS2 (fx, fy, s, u0,
+    v0, k1, k2, p1, p2: OpenCV's plumb_bob without k3) with its D held by a prior for a raw image through a lens.
+    The tracks stay raw pixels and the lens is inside every projection, so K and D are solved as one camera (an
+    undistortion at a guessed K converged at ~5 % a round from 15 % off, measured on synthetic turns)."""
+    lens: LensDistortion | None = None
+
+    @staticmethod
+    def supports(lens: LensDistortion | None) -> bool:
+        return lens is None or (lens.model == "plumb_bob" and lens.coeffs[4] == 0.0)
+
+    @property
+    def dim(self) -> int:
+        return 5 if self.lens is None else 9
+
+    def make(self, cam: PinholeCamera):
+        if self.lens is None:
+            return gtsam.Cal3_S2(cam.fx, cam.fy, 0.0, cam.cx, cam.cy)
+        k1, k2, p1, p2 = self.lens.coeffs[:4]
+        return gtsam.Cal3DS2(cam.fx, cam.fy, 0.0, cam.cx, cam.cy, k1, k2, p1, p2)
+
+    def at(self, values: gtsam.Values):
+        return values.atCal3_S2(KEY_K(0)) if self.lens is None else values.atCal3DS2(KEY_K(0))
+
+    def sfm_factor(self, *a):
+        return (gtsam.GeneralSFMFactor2Cal3_S2 if self.lens is None else gtsam.GeneralSFMFactor2Cal3DS2)(*a)
+
+    def projection_factor(self, *a):
+        return (gtsam.GenericProjectionFactorCal3_S2 if self.lens is None else
+                gtsam.GenericProjectionFactorCal3DS2)(*a)
+
+    def prior(self, cal, sigmas5: np.ndarray):
+        """A prior on the calibration: these sigmas on (fx, fy, s, u0, v0), the lens' D held."""
+        sig = np.r_[sigmas5, np.full(self.dim - 5, 1e-6)]
+        return (gtsam.PriorFactorCal3_S2 if self.lens is None else gtsam.PriorFactorCal3DS2)(
+            KEY_K(0), cal, gtsam.noiseModel.Diagonal.Sigmas(sig))
+
+    def project(self, pc: np.ndarray, K: np.ndarray) -> np.ndarray:
+        """(N, 3) camera-frame points (z > 0) -> (N, 2) image pixels (raw, through the lens)."""
+        if self.lens is None:
+            q = (K @ pc.T).T
+            return q[:, :2] / q[:, 2:3]
+        return self.lens.project(pc, K)
+
+    def undistort(self, pts: np.ndarray, K: np.ndarray) -> np.ndarray:
+        return pts if self.lens is None else self.lens.undistort(pts, K).astype(np.float32)
+
+    @property
+    def cv_d(self) -> np.ndarray | None:
+        return None if self.lens is None else self.lens.cv
 
 
-def _camera(cal: gtsam.Cal3_S2, width: int, height: int) -> PinholeCamera:
+def _camera(cal, width: int, height: int) -> PinholeCamera:
     return PinholeCamera(width, height, cal.fx(), cal.fy(), cal.px(), cal.py())
 
 
-def _aspect_factor(aspect: float, sigma: float) -> gtsam.CustomFactor:
-    """fx - aspect * fy = 0 on the calibration (tangent order fx, fy, s, u0, v0): the pixel aspect does not drift."""
+def _aspect_factor(aspect: float, sigma: float, kind: CalKind) -> gtsam.CustomFactor:
+    """fx - aspect * fy = 0 on the calibration (tangent order fx, fy, s, u0, v0[, k1, k2, p1, p2]): the pixel
+    aspect does not drift."""
     def err(_f: gtsam.CustomFactor, v: gtsam.Values, H: list | None) -> np.ndarray:
-        c = v.atCal3_S2(KEY_K(0))
+        c = kind.at(v)
         if H is not None:
-            H[0] = np.array([[1.0, -aspect, 0.0, 0.0, 0.0]])
+            H[0] = np.r_[1.0, -aspect, np.zeros(kind.dim - 2)].reshape(1, -1)
         return np.array([c.fx() - aspect * c.fy()])
     return gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(1, sigma), [KEY_K(0)], err)
 
@@ -143,6 +195,7 @@ class WindowBundle:
     points: dict[int, np.ndarray] = field(default_factory=dict)
     priors: dict[int, tuple[int, float]] = field(default_factory=dict)   # track -> (keyframe, learned z-depth)
     pause: Callable[[], None] | None = None    # called between solver iterations: lets a busier thread run
+    kind: CalKind = field(default_factory=CalKind)   # the lens of the raw tracks (held), none by default
 
     def reset(self, camera: PinholeCamera | None = None) -> None:
         if camera is not None:
@@ -158,8 +211,13 @@ class WindowBundle:
         Depth-free on purpose: a depth net that has never seen the vehicle's roads put PnP starts tens of degrees
         off on real KITTI frames (measured, session 4). A new keyframe's pose comes from RANSAC PnP on triangulated
         landmarks, else from the essential matrix with the previous keyframe (scaled by the previous step); the
-        learned depth only sets the metric scale of the window's first pair."""
+        learned depth only sets the metric scale of the window's first pair. Through a lens this runs on the tracks
+        undistorted at the warm start's K (a start only: the solve itself projects through the lens)."""
         K = self.camera.K
+        if self.kind.lens is not None:
+            tracker = WindowTracker(tracker.config, tracker.window,
+                                    [FrameTracks(f.kf, f.stamp, f.ids, self.kind.undistort(f.pts, K))
+                                     for f in tracker.frames], tracker.rejected)
         alive_kf = {f.kf for f in tracker.frames}
         alive_ids = {int(i) for f in tracker.frames for i in f.ids}
         for kf in [k for k in self.poses if k not in alive_kf]:
@@ -325,7 +383,7 @@ class WindowBundle:
 
     # -- the round's solve ---------------------------------------------------------------------------------
     def _graph(self, obs: dict[int, list[tuple[int, np.ndarray]]], frames_kf: list[int], K_free: bool,
-               anchor: int, cal: gtsam.Cal3_S2) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, int]:
+               anchor: int, cal) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, int]:
         cfg = self.config
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
@@ -337,11 +395,11 @@ class WindowBundle:
             for fi, p in lst:
                 kf = frames_kf[fi]
                 if K_free:
-                    graph.add(gtsam.GeneralSFMFactor2Cal3_S2(gtsam.Point2(*map(float, p)), robust, X(kf), L(tid),
-                                                             KEY_K(0)))
+                    graph.add(self.kind.sfm_factor(gtsam.Point2(*map(float, p)), robust, X(kf), L(tid),
+                                                   KEY_K(0)))
                 else:
-                    graph.add(gtsam.GenericProjectionFactorCal3_S2(gtsam.Point2(*map(float, p)), robust, X(kf),
-                                                                   L(tid), cal))
+                    graph.add(self.kind.projection_factor(gtsam.Point2(*map(float, p)), robust, X(kf), L(tid),
+                                                          cal))
                 used_kf.add(kf)
                 n_obs += 1
             values.insert(L(tid), gtsam.Point3(*self.points[tid]))
@@ -367,10 +425,9 @@ class WindowBundle:
                 graph.add(_distance_factor(far, origin, length, 1e-2 * length))
         if K_free:
             values.insert(KEY_K(0), cal)
-            graph.add(gtsam.PriorFactorCal3_S2(KEY_K(0), cal, gtsam.noiseModel.Diagonal.Sigmas(
-                np.array([1e4, 1e4, 1e-3, 1e4, 1e4]))))
+            graph.add(self.kind.prior(cal, np.array([1e4, 1e4, 1e-3, 1e4, 1e4])))
             if cfg.aspect_tie:
-                graph.add(_aspect_factor(cal.fx() / cal.fy(), 1e-3))
+                graph.add(_aspect_factor(cal.fx() / cal.fy(), 1e-3, self.kind))
         return graph, values, n_obs
 
     def solve(self, tracker: WindowTracker, depth_at: DepthAt, train_kf: set[int], free: tuple[str, ...] = PARAMS
@@ -387,19 +444,19 @@ class WindowBundle:
             return self._failed(f"too few tracks in the window ({len(obs)} triangulated landmarks seen "
                                 f"{cfg.min_obs}+ times in {len(train_order)} keyframes; a camera that does not "
                                 f"translate gives no parallax)")
-        cal0 = _cal(self.camera)
+        cal0 = self.kind.make(self.camera)
         graph, values, n_obs = self._graph(obs, frames_kf, True, train_order[0], cal0)
         held = [i for i, n in enumerate(("fx", "fy", "", "cx", "cy")) if n and n not in free]
         if held:
             sig = np.full(5, 1e6)
             sig[held] = 1e-6
-            graph.add(gtsam.PriorFactorCal3_S2(KEY_K(0), cal0, gtsam.noiseModel.Diagonal.Sigmas(sig)))
+            graph.add(self.kind.prior(cal0, sig))
         try:
             result = _optimize(graph, values, cfg.iterations, self.pause)
             result = self._k_steps(graph, result)
         except RuntimeError as e:    # an indeterminate system (degenerate window): hold
             return self._failed(f"bundle adjustment failed: {str(e).splitlines()[0][:120]}")
-        cal = result.atCal3_S2(KEY_K(0))
+        cal = self.kind.at(result)
         if not all(math.isfinite(v) for v in cal.vector()) or cal.fx() <= 0 or cal.fy() <= 0:
             return self._failed("bundle adjustment diverged (non-finite or negative focal length)")
         # Adopt the solution; reject the tracks that still do not fit (movers along their epipolar lines).
@@ -435,7 +492,7 @@ class WindowBundle:
             sig = np.sqrt(np.clip(np.diag(cov), 0.0, None))
         except (RuntimeError, np.linalg.LinAlgError):
             return values
-        fx = values.atCal3_S2(KEY_K(0)).fx()
+        fx = self.kind.at(values).fx()
         if not np.all(np.isfinite(sig)) or sig[0] > cfg.k_steps_max_sigma * fx:
             return values      # (measured: on the straight real KITTI frames the steps ran K off and lost tracks)
         for _ in range(cfg.k_steps):
@@ -451,12 +508,12 @@ class WindowBundle:
                 break
             free = sig > 1e-4              # skew and held parameters are pinned by priors
             dk = dk * min(1.0, float(np.min(3.0 * sig[free] / np.maximum(np.abs(dk[free]), 1e-12))))
-            cal = values.atCal3_S2(KEY_K(0))
+            cal = self.kind.at(values)
             for t in (1.0, 0.5, 0.25):
                 k_new = cal.retract(t * dk)
                 pinned = gtsam.NonlinearFactorGraph()
                 pinned.push_back(graph)
-                pinned.add(gtsam.PriorFactorCal3_S2(KEY_K(0), k_new, gtsam.noiseModel.Isotropic.Sigma(5, 1e-6)))
+                pinned.add(self.kind.prior(k_new, np.full(5, 1e-6)))
                 start = gtsam.Values(values)
                 start.update(KEY_K(0), k_new)
                 trial = _optimize(pinned, start, cfg.k_inner_iterations, self.pause)
@@ -469,7 +526,7 @@ class WindowBundle:
         return values
 
     def _adopt_points(self, result: gtsam.Values, obs: dict[int, list[tuple[int, np.ndarray]]],
-                      frames_kf: list[int], cal: gtsam.Cal3_S2) -> tuple[set[int], float, int]:
+                      frames_kf: list[int], cal) -> tuple[set[int], float, int]:
         """Points from the solve; -> (tracks with a residual above outlier_px, sum of squared inlier residuals
         in px^2, inlier observation count)."""
         K = np.array([[cal.fx(), 0, cal.px()], [0, cal.fy(), cal.py()], [0, 0, 1.0]])
@@ -485,7 +542,7 @@ class WindowBundle:
                 if pc[2] <= 1e-6:
                     res.append(math.inf)
                     continue
-                q = K @ (pc / pc[2])
+                q = self.kind.project(pc[None], K)[0]
                 res.append(float(np.hypot(q[0] - p[0], q[1] - p[1])))
             if max(res) > self.config.outlier_px:
                 bad.add(tid)
@@ -531,7 +588,7 @@ class WindowBundle:
             return math.nan
         saved_poses, saved_points = dict(self.poses), dict(self.points)
         try:
-            graph, values, _ = self._graph(obs, frames_kf, False, train_order[0], _cal(camera))
+            graph, values, _ = self._graph(obs, frames_kf, False, train_order[0], self.kind.make(camera))
             result = _optimize(graph, values, cfg.ab_iterations, self.pause)
             pts = {tid: np.asarray(result.atPoint3(L(tid))) for tid in obs}
         except RuntimeError:
@@ -546,16 +603,16 @@ class WindowBundle:
                 continue
             obj = np.array([pts[int(f.ids[j])] for j in sel], np.float64)
             img = f.pts[sel].astype(np.float64)
-            ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, None, iterationsCount=100, reprojectionError=4.0,
-                                                     confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
+            ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, self.kind.cv_d, iterationsCount=100,
+                                                     reprojectionError=4.0, confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
             if not ok or inl is None or len(inl) < 12:
                 continue
             inl = inl.reshape(-1)
-            ok, rvec, tvec = cv2.solvePnP(obj[inl], img[inl], K, None, rvec, tvec, True, cv2.SOLVEPNP_ITERATIVE)
+            ok, rvec, tvec = cv2.solvePnP(obj[inl], img[inl], K, self.kind.cv_d, rvec, tvec, True,
+                                          cv2.SOLVEPNP_ITERATIVE)
             pc = (cv2.Rodrigues(rvec)[0] @ obj.T + tvec.reshape(3, 1)).T
             front = pc[:, 2] > 1e-6
-            q = (K @ pc[front].T).T
-            r = np.linalg.norm(q[:, :2] / q[:, 2:3] - img[front], axis=1)
+            r = np.linalg.norm(self.kind.project(pc[front], K) - img[front], axis=1)
             behind = int((~front).sum())          # scored as an outlier residual
             total += float(np.where(r <= h, 0.5 * r * r, h * (r - 0.5 * h)).sum())
             total += behind * h * (cfg.outlier_px - 0.5 * h)

@@ -20,8 +20,9 @@ import numpy as np
 import torch
 
 from selfcal_ros.core.calib.tracks import TrackerConfig, WindowTracker
-from selfcal_ros.core.calib.window_ba import PARAMS, WindowBundle, WindowConfig, WindowResult
+from selfcal_ros.core.calib.window_ba import PARAMS, CalKind, WindowBundle, WindowConfig, WindowResult
 from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.distortion import LensDistortion
 from selfcal_ros.core.keyframes import Keyframe
 
 DepthBatch = Callable[[torch.Tensor], torch.Tensor]   # (B, 3, h, w) [0, 1] -> (B, 1, h, w) z-depth
@@ -57,6 +58,8 @@ class WindowEstimator:
     sigma_inflation: float = 3.0         # cx, cy
     config: WindowConfig = field(default_factory=WindowConfig)
     pause: Callable[[], None] | None = None    # handed to the bundle: called between solver iterations
+    # The lens of the raw frames (the nominal's D), held while K is learned: see CalKind. Set it with set_lens.
+    distortion: LensDistortion | None = None
     tracker: WindowTracker = field(init=False)
     bundle: WindowBundle | None = field(init=False, default=None)
     _pending: list[Keyframe] = field(init=False, default_factory=list)
@@ -73,6 +76,14 @@ class WindowEstimator:
         self.bundle = None
         self._pending.clear()
         self._depth.clear()
+
+    def set_lens(self, lens: LensDistortion | None) -> None:
+        """A new lens D: the solve restarts from the next round's start K (the tracks are kept, they are raw)."""
+        if not CalKind.supports(lens):
+            raise ValueError(f"the window models plumb_bob without k3 only, got {lens}")
+        if lens != self.distortion:
+            self.distortion = lens
+            self.bundle = None
 
     def push(self, kf: Keyframe) -> None:
         """A new keyframe (needs kf.grey at the tracking size); tracked at the next round, on the worker."""
@@ -123,7 +134,8 @@ class WindowEstimator:
             self._track_size = self._pending[-1].grey.shape[:2]
         grey_h, grey_w = self._track_size
         if self.bundle is None or (self.bundle.camera.width, self.bundle.camera.height) != (grey_w, grey_h):
-            self.bundle = WindowBundle(start.scaled(grey_w, grey_h), self.config, pause=self.pause)
+            self.bundle = WindowBundle(start.scaled(grey_w, grey_h), self.config, pause=self.pause,
+                                       kind=CalKind(self.distortion))
         lost = self.tracker.lost_all
         new = self._ingest(depth_fn)
         train = {f.kf for f in self.tracker.frames if not self.is_held(f.kf)}

@@ -1,0 +1,150 @@
+"""Lens distortion (core/distortion.py): CameraInfo D read and refused, points undistorted and distorted as OpenCV
+does, the published P checked against cv2.undistortPoints / cv2.projectPoints, and the synthetic renderer's
+distorted frames consistent with their pinhole twins."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.distortion import LensDistortion
+from selfcal_ros.data.synthetic import generate
+from selfcal_ros.errors import UserError
+
+K = np.array([[360.0, 0.0, 320.0], [0.0, 358.0, 97.0], [0.0, 0.0, 1.0]])
+PLUMB = {"distortion_model": "plumb_bob", "d": [-0.28, 0.07, 2e-4, -1e-4, 0.0]}
+RATIONAL = {"distortion_model": "rational_polynomial", "d": [-0.3, 0.09, 1e-4, 2e-4, -0.01, 0.02, 0.01, 0.001]}
+
+
+def _grid(w: int = 640, h: int = 192, step: int = 16) -> np.ndarray:
+    u, v = np.meshgrid(np.arange(0, w, step, dtype=np.float64), np.arange(0, h, step, dtype=np.float64))
+    return np.stack([u.ravel(), v.ravel()], 1)
+
+
+@pytest.mark.parametrize("info", [PLUMB, RATIONAL], ids=["plumb_bob", "rational_polynomial"])
+def test_undistort_then_distort_is_the_identity_to_a_micro_pixel(info):
+    lens = LensDistortion.from_camera_info(info)
+    raw = _grid()
+    und = lens.undistort(raw, K)
+    assert np.abs(und - raw).max() > 5.0                       # the lens does move the corners
+    assert np.abs(lens.distort(und, K) - raw).max() < 1e-6
+    # the same as OpenCV's own projection of the undistorted rays
+    x = np.linalg.solve(K, np.c_[und, np.ones(len(und))].T).T
+    cv_raw, _ = cv2.projectPoints(x.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K, np.array(info["d"]))
+    assert np.abs(cv_raw.reshape(-1, 2) - raw).max() < 1e-6
+
+
+def test_camera_info_distortion_is_read_and_bad_models_are_refused_in_one_line():
+    assert LensDistortion.from_camera_info({"distortion_model": "plumb_bob", "d": [0.0] * 5}) is None
+    assert LensDistortion.from_camera_info({"distortion_model": "plumb_bob", "d": []}) is None
+    lens = LensDistortion.from_camera_info(PLUMB)
+    assert lens.model == "plumb_bob" and lens.coeffs == tuple(PLUMB["d"])
+    for bad, words in (({"distortion_model": "fov", "d": [0.9]}, "not supported"),
+                       ({"distortion_model": "plumb_bob", "d": [-0.2, 0.1]}, "needs 5"),
+                       ({"distortion_model": "rational_polynomial", "d": [0.1] * 5}, "needs 8"),
+                       ({"distortion_model": "plumb_bob", "d": [float("nan")] * 5}, "finite")):
+        with pytest.raises(UserError, match=words) as e:
+            LensDistortion.from_camera_info(bad)
+        assert "\n" not in str(e.value)
+
+
+def test_published_camera_info_pairs_K_with_the_held_D_and_P_is_the_rectified_K():
+    """What the node publishes for a plumb_bob camera: K learned, D the nominal's, R = I and P = [K | 0], i.e. the
+    rectified image is the undistorted image with the same K. Checked against OpenCV: rectifying raw pixels with
+    (K, D, R, P) gives the undistorted pinhole pixels, and projecting those rays through (K, D) gives the raw back."""
+    cam = PinholeCamera(640, 192, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+    info = cam.to_camera_info(PLUMB["d"], "plumb_bob")
+    assert info["d"] == PLUMB["d"] and info["distortion_model"] == "plumb_bob"
+    P = np.array(info["p"]).reshape(3, 4)
+    R = np.array(info["r"]).reshape(3, 3)
+    assert np.allclose(P[:, :3], K) and np.allclose(P[:, 3], 0) and np.allclose(R, np.eye(3))
+    raw = _grid()
+    rect = cv2.undistortPoints(raw.reshape(-1, 1, 2), np.array(info["k"]).reshape(3, 3), np.array(info["d"]), R,
+                               P[:, :3], criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12))
+    lens = LensDistortion.from_camera_info(info)
+    assert np.abs(rect.reshape(-1, 2) - lens.undistort(raw, K)).max() < 1e-9
+    rays = np.linalg.solve(P[:, :3], np.c_[rect.reshape(-1, 2), np.ones(len(raw))].T).T
+    back, _ = cv2.projectPoints(rays.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K, np.array(info["d"]))
+    assert np.abs(back.reshape(-1, 2) - raw).max() < 1e-6
+
+
+def test_a_distorted_synthetic_frame_is_its_pinhole_twin_seen_through_the_lens():
+    """Frame 3 of turns rendered with k1 -0.28, k2 0.07: sampling the pinhole render at the undistorted position of
+    every raw pixel gives the distorted render (up to interpolation), the depth follows the same rays, and the
+    bag's camera_info (nominal and truth) carries the D."""
+    plain = generate("turns", 4, 0, 640, 192)
+    bent = generate("turns", 4, 0, 640, 192, distortion=LensDistortion("plumb_bob", (-0.28, 0.07, 0.0, 0.0, 0.0)))
+    lens = bent.distortion
+    und = lens.undistort(_grid(640, 192, 1), plain.K).astype(np.float32)
+    mx, my = und[:, 0].reshape(192, 640), und[:, 1].reshape(192, 640)
+    inside = (mx > 2) & (mx < 637) & (my > 2) & (my < 189)
+    resampled = cv2.remap(plain.images[3], mx, my, cv2.INTER_LINEAR).astype(np.float32)
+    diff = np.abs(resampled - bent.images[3].astype(np.float32)).mean(axis=2)[inside]
+    assert np.median(diff) < 4.0, np.median(diff)
+    assert np.median(np.abs(plain.images[3].astype(np.float32) - bent.images[3].astype(np.float32))) > 4.0
+    for nominal in (True, False):
+        info = bent.camera_info(nominal=nominal)
+        assert info["distortion_model"] == "plumb_bob" and info["d"] == [-0.28, 0.07, 0.0, 0.0, 0.0]
+
+
+def test_exact_tracks_through_a_lens_give_back_the_true_K_only_when_the_lens_is_modelled():
+    """The window bundle with the lens inside every projection (Cal3DS2, D held): exact tracks through k1 -0.28,
+    k2 0.07 from fx +15 %, cx -12, cy +4 px come back to the truth; the same raw tracks solved as a pinhole (the
+    lens ignored) do not (measured: fx +0.001 % after 3 rounds, against +129 % after one round of 20 iterations)."""
+    from selfcal_ros.core.calib.tracks import FrameTracks, WindowTracker
+    from selfcal_ros.core.calib.window_ba import CalKind, WindowBundle, WindowConfig
+    from test_window import _exact_tracks
+
+    seq = generate("turns", 30, 0, 640, 192)
+    K = seq.K
+    start = PinholeCamera(640, 192, 1.15 * K[0, 0], 1.15 * K[1, 1], K[0, 2] - 12, K[1, 2] + 4)
+    lens = LensDistortion("plumb_bob", (-0.28, 0.07, 0.0, 0.0, 0.0))
+    raw = WindowTracker(window=64)
+    for f in _exact_tracks(seq, 0.0, np.random.default_rng(0)).frames:
+        raw.frames.append(FrameTracks(f.kf, f.stamp, f.ids, lens.distort(f.pts, K).astype(np.float32)))
+
+    def solve(kind: CalKind, rounds: int, iterations: int) -> PinholeCamera:
+        ba = WindowBundle(start, WindowConfig(iterations=iterations), kind=kind)
+        for _ in range(rounds):
+            r = ba.solve(raw, lambda kf, pts: np.full(len(pts), 15.0), {f.kf for f in raw.frames})
+            assert r.ok, r.reason
+        return r.camera
+
+    c = solve(CalKind(lens), 3, 100)
+    assert abs(c.fx / K[0, 0] - 1) < 1e-3 and abs(c.cx - K[0, 2]) < 0.2 and abs(c.cy - K[1, 2]) < 0.2, c
+    c = solve(CalKind(), 1, 20)
+    assert abs(c.fx / K[0, 0] - 1) > 0.2, c
+
+
+def test_replay_of_a_distorted_bag_with_D_held_recalibrates_K(tmp_path):
+    """Raw frames through a k1 -0.28, k2 0.07 lens (turns, seed 0, 60 frames, 640x192), the nominal's focal 15 %
+    off, its principal point and D the true ones. Measured: fx +1.57 % (seed 1: +1.24 %; 1242x375 seed 21:
+    +1.14 %, cx -5.6 px), cx and cy held; the same bag with D left out of the camera_info (the old behaviour)
+    publishes nothing (the window finds K unobservable, 1-sigma 5 %). The issue's bar (fx 1 %) is not met yet.
+    The report says which D goes out with the K, and an estimator that would ignore the lens is refused."""
+    from conftest import run_cli
+    from selfcal_ros.data.synthetic import write_bag
+    from test_window import _never_worse, _params, _replay
+
+    lens = LensDistortion("plumb_bob", (-0.28, 0.07, 0.0, 0.0, 0.0))
+    seq = generate("turns", 60, 0, 640, 192, distortion=lens)
+    seq.K_nominal = seq.K.copy()
+    seq.K_nominal[0, 0] *= 1.15
+    seq.K_nominal[1, 1] *= 1.15
+    bag = write_bag(seq, tmp_path / "d.mcap")
+    r = _replay(bag, tmp_path, _params(tmp_path))
+    e = r["error"]
+    assert r["distortion"] == {"model": "plumb_bob", "d": list(lens.coeffs)}
+    assert abs(e["fx_pct"]) < 2.0 and abs(e["fy_pct"]) < 2.0, r["final"]
+    assert abs(e["cx_px"]) < 2.0 and abs(e["cy_px"]) < 2.0, r["final"]
+    _never_worse(r)
+    # An estimator that would ignore the lens is refused in one line, not run biased.
+    params = tmp_path / "photometric.yaml"
+    doc = yaml.safe_load(_params(tmp_path).read_text())
+    doc["recalibrator"]["ros__parameters"]["estimator"] = "photometric"
+    params.write_text(yaml.safe_dump(doc))
+    out = run_cli("replay", str(bag), "--report", str(tmp_path / "p.json"), "-q", "--device", "cpu", "--params",
+                  str(params))
+    assert out.returncode != 0 and "only estimator window" in out.stderr and "Traceback" not in out.stderr
