@@ -34,7 +34,7 @@ MIN_REGISTERED_FRACTION = 0.5
 COLMAP_PIXEL_OFFSET = 0.5
 
 
-CAMERA_MODELS = ("PINHOLE", "SIMPLE_PINHOLE")  # fx, fy, cx, cy | one f (fx = fy), cx, cy
+CAMERA_MODELS = ("PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "OPENCV")  # the last two with a lens
 
 
 def to_colmap(k: dict[str, float], model: str = "PINHOLE") -> list[float]:
@@ -42,14 +42,26 @@ def to_colmap(k: dict[str, float], model: str = "PINHOLE") -> list[float]:
     pp = [k["cx"] + COLMAP_PIXEL_OFFSET, k["cy"] + COLMAP_PIXEL_OFFSET]
     if model == "SIMPLE_PINHOLE":
         return [math.sqrt(k["fx"] * k["fy"]), *pp]
+    if model == "SIMPLE_RADIAL":       # f, cx, cy, k (the lens starts at none)
+        return [math.sqrt(k["fx"] * k["fy"]), *pp, k.get("k1", 0.0)]
+    if model == "OPENCV":              # fx, fy, cx, cy, k1, k2, p1, p2
+        return [k["fx"], k["fy"], *pp, *(k.get(n, 0.0) for n in ("k1", "k2", "p1", "p2"))]
     return [k["fx"], k["fy"], *pp]
 
 
-def from_colmap(params: Any) -> dict[str, float]:
-    """OpenCV-convention {"fx", "fy", "cx", "cy"} from COLMAP PINHOLE (4) or SIMPLE_PINHOLE (3) params."""
+def from_colmap(params: Any, model: str = "PINHOLE") -> dict[str, float]:
+    """OpenCV-convention {"fx", "fy", "cx", "cy"} (plus the lens: "k1", ...) from COLMAP PINHOLE (4),
+    SIMPLE_PINHOLE (3), SIMPLE_RADIAL (4: f, cx, cy, k) or OPENCV (8) params."""
     v = [float(x) for x in params]
+    lens: dict[str, float] = {}
+    if len(v) == 8:
+        lens = dict(zip(("k1", "k2", "p1", "p2"), v[4:]))
+        v = v[:4]
+    elif len(v) == 4 and model == "SIMPLE_RADIAL":
+        lens = {"k1": v[3]}
+        v = [v[0], v[0], v[1], v[2]]
     fx, fy, cx, cy = v if len(v) == 4 else (v[0], v[0], v[1], v[2])
-    return {"fx": fx, "fy": fy, "cx": cx - COLMAP_PIXEL_OFFSET, "cy": cy - COLMAP_PIXEL_OFFSET}
+    return {"fx": fx, "fy": fy, "cx": cx - COLMAP_PIXEL_OFFSET, "cy": cy - COLMAP_PIXEL_OFFSET, **lens}
 
 
 def k_error(est: dict[str, float] | None, truth: dict[str, float] | None) -> dict[str, float] | None:
@@ -166,7 +178,8 @@ def calibrate(image_dir: Path, nominal: dict[str, float], workdir: Path, *, matc
     options.min_model_size = 3
     options.ba_refine_focal_length = refine == "all"
     options.ba_refine_principal_point = refine == "all" and refine_principal_point
-    options.ba_refine_extra_params = False  # PINHOLE has none; said explicitly so a model change cannot add any
+    # PINHOLE has none; a lens model (SIMPLE_RADIAL, OPENCV) refines its distortion with the focal
+    options.ba_refine_extra_params = refine == "all" and camera_model in ("SIMPLE_RADIAL", "OPENCV")
     options.extract_colors = False
     if map_timeout_s:
         # Bounds the full benchmark on hard sequences (KITTI's near-stationary tail spawns many tiny models).
@@ -193,7 +206,7 @@ def calibrate(image_dir: Path, nominal: dict[str, float], workdir: Path, *, matc
         return result
     rec = max(models.values(), key=lambda r: r.num_reg_images())
     cam = next(iter(rec.cameras.values()))
-    est = from_colmap(cam.params)
+    est = from_colmap(cam.params, camera_model)
     fx, fy, cx, cy = (est[k] for k in KEYS)
     result.update(est, registered=int(rec.num_reg_images()),
                   points3D=int(rec.num_points3D()), reproj_px=float(rec.compute_mean_reprojection_error()))

@@ -148,3 +148,17 @@ def test_replay_of_a_distorted_bag_with_D_held_recalibrates_K(tmp_path):
     out = run_cli("replay", str(bag), "--report", str(tmp_path / "p.json"), "-q", "--device", "cpu", "--params",
                   str(params))
     assert out.returncode != 0 and "only estimator window" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_synth_cli_writes_the_lens_into_both_camera_infos_and_refuses_coefficients_without_it(tmp_path):
+    from conftest import run_cli
+    from selfcal_ros.data.bags import INFO_TOPIC, TRUTH_TOPIC, read_camera_info
+
+    bag = tmp_path / "d.mcap"
+    out = run_cli("synth", str(bag), "--frames", "3", "--distortion", "plumb_bob", "--k1", "-0.28", "--k2", "0.07")
+    assert out.returncode == 0 and "plumb_bob D -0.28 0.07 0 0 0" in out.stdout, out.stderr
+    for topic in (INFO_TOPIC, TRUTH_TOPIC):
+        info = read_camera_info(bag, topic)
+        assert info["distortion_model"] == "plumb_bob" and info["d"] == [-0.28, 0.07, 0.0, 0.0, 0.0]
+    out = run_cli("synth", str(tmp_path / "e.mcap"), "--frames", "3", "--k1", "-0.28")
+    assert out.returncode != 0 and "need --distortion plumb_bob" in out.stderr and "Traceback" not in out.stderr
