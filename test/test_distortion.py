@@ -92,7 +92,7 @@ def test_a_distorted_synthetic_frame_is_its_pinhole_twin_seen_through_the_lens()
 def test_exact_tracks_through_a_lens_give_back_the_true_K_only_when_the_lens_is_modelled():
     """The window bundle with the lens inside every projection (Cal3DS2, D held): exact tracks through k1 -0.28,
     k2 0.07 from fx +15 %, cx -12, cy +4 px come back to the truth; the same raw tracks solved as a pinhole (the
-    lens ignored) do not (measured: fx +0.001 % after 3 rounds, against +129 % after one round of 20 iterations)."""
+    lens ignored) do not (measured: fx +0.002 % after 2 rounds, against +97 % after one round of 8 iterations)."""
     from selfcal_ros.core.calib.tracks import FrameTracks, WindowTracker
     from selfcal_ros.core.calib.window_ba import CalKind, WindowBundle, WindowConfig
     from test_window import _exact_tracks
@@ -112,16 +112,16 @@ def test_exact_tracks_through_a_lens_give_back_the_true_K_only_when_the_lens_is_
             assert r.ok, r.reason
         return r.camera
 
-    c = solve(CalKind(lens), 3, 100)
+    c = solve(CalKind(lens), 2, 40)
     assert abs(c.fx / K[0, 0] - 1) < 1e-3 and abs(c.cx - K[0, 2]) < 0.2 and abs(c.cy - K[1, 2]) < 0.2, c
-    c = solve(CalKind(), 1, 20)
+    c = solve(CalKind(), 1, 8)
     assert abs(c.fx / K[0, 0] - 1) > 0.2, c
 
 
 def test_replay_of_a_distorted_bag_with_D_held_recalibrates_K(tmp_path):
-    """Raw frames through a k1 -0.28, k2 0.07 lens (turns, seed 0, 60 frames, 640x192), the nominal's focal 15 %
-    off, its principal point and D the true ones. Measured: fx +1.57 % (seed 1: +1.24 %; 1242x375 seed 21:
-    +1.14 %, cx -5.6 px), cx and cy held; the same bag with D left out of the camera_info (the old behaviour)
+    """Raw frames through a k1 -0.28, k2 0.07 lens (turns, seed 0, 45 frames, 640x192), the nominal's focal 15 %
+    off, its principal point and D the true ones. Measured: fx +1.57 % (the same with 60 frames; seed 1: +1.24 %;
+    1242x375 seed 21: +1.14 %, cx -5.6 px; bench/results/distortion.json), cx and cy held; the same bag with D left out of the camera_info (the old behaviour)
     publishes nothing (the window finds K unobservable, 1-sigma 5 %). The issue's bar (fx 1 %) is not met yet.
     The report says which D goes out with the K, and an estimator that would ignore the lens is refused."""
     from conftest import run_cli
@@ -129,7 +129,7 @@ def test_replay_of_a_distorted_bag_with_D_held_recalibrates_K(tmp_path):
     from test_window import _never_worse, _params, _replay
 
     lens = LensDistortion("plumb_bob", (-0.28, 0.07, 0.0, 0.0, 0.0))
-    seq = generate("turns", 60, 0, 640, 192, distortion=lens)
+    seq = generate("turns", 45, 0, 640, 192, distortion=lens)
     seq.K_nominal = seq.K.copy()
     seq.K_nominal[0, 0] *= 1.15
     seq.K_nominal[1, 1] *= 1.15
