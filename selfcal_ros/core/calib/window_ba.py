@@ -530,26 +530,28 @@ class WindowBundle:
         """Points from the solve; -> (tracks with a residual above outlier_px, sum of squared inlier residuals
         in px^2, inlier observation count)."""
         K = np.array([[cal.fx(), 0, cal.px()], [0, cal.fy(), cal.py()], [0, 0, 1.0]])
-        bad: set[int] = set()
-        sq, n = 0.0, 0
+        owner, pcs, seen = [], [], []
         for tid, lst in obs.items():
             x = np.asarray(result.atPoint3(L(tid)))
             self.points[tid] = x
-            res = []
             for fi, p in lst:
                 T = self.poses[frames_kf[fi]]
-                pc = T[:3, :3].T @ (x - T[:3, 3])
-                if pc[2] <= 1e-6:
-                    res.append(math.inf)
-                    continue
-                q = self.kind.project(pc[None], K)[0]
-                res.append(float(np.hypot(q[0] - p[0], q[1] - p[1])))
-            if max(res) > self.config.outlier_px:
-                bad.add(tid)
-            else:
-                sq += sum(r * r for r in res)
-                n += len(res)
-        return bad, sq, n
+                pcs.append(T[:3, :3].T @ (x - T[:3, 3]))
+                seen.append(p)
+                owner.append(tid)
+        if not owner:
+            return set(), 0.0, 0
+        pc, seen_px, owner_a = np.array(pcs), np.array(seen, np.float64), np.array(owner)
+        front = pc[:, 2] > 1e-6
+        r = np.full(len(pc), np.inf)
+        # one projection for every observation (through the lens: one cv2 call, not one per observation)
+        r[front] = np.linalg.norm(self.kind.project(pc[front], K) - seen_px[front], axis=1)
+        worst: dict[int, float] = {}
+        for tid, v in zip(owner_a.tolist(), r.tolist()):
+            worst[tid] = max(worst.get(tid, 0.0), v)
+        bad = {tid for tid, v in worst.items() if v > self.config.outlier_px}
+        keep = np.array([t not in bad for t in owner_a.tolist()], bool)
+        return bad, float(np.sum(r[keep] ** 2)), int(keep.sum())
 
     def _sigma(self, graph: gtsam.NonlinearFactorGraph, result: gtsam.Values, var: float) -> dict[str, float]:
         """1-sigma of fx, fy, cx, cy (tracking px) from the marginal covariance x the variance factor; inf when the
