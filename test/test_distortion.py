@@ -121,9 +121,10 @@ def test_exact_tracks_through_a_lens_give_back_the_true_K_only_when_the_lens_is_
 def test_replay_of_a_distorted_bag_with_D_held_recalibrates_K(tmp_path):
     """Raw frames through a k1 -0.28, k2 0.07 lens (turns, seed 0, 45 frames, 640x192), the nominal's focal 15 %
     off, its principal point and D the true ones. Measured: fx +1.57 % (the same with 60 frames; seed 1: +1.24 %;
-    1242x375 seed 21: +1.14 %, cx -5.6 px; bench/results/distortion.json), cx and cy held; the same bag with D left out of the camera_info (the old behaviour)
-    publishes nothing (the window finds K unobservable, 1-sigma 5 %). The issue's bar (fx 1 %) is not met yet.
-    The report says which D goes out with the K, and an estimator that would ignore the lens is refused."""
+    1242x375 seed 21: +1.14 %, cx -5.6 px; bench/results/distortion.json), cx and cy held; the same bag with D
+    left out of the camera_info (the old behaviour) publishes nothing (the window finds K unobservable, 1-sigma
+    5 %). The issue's bar (fx 1 %) is not met yet. The report says which D goes out with the K, and an estimator
+    that would ignore the lens is refused."""
     from conftest import run_cli
     from selfcal_ros.data.synthetic import write_bag
     from test_window import _never_worse, _params, _replay
