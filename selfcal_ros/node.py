@@ -334,11 +334,13 @@ class RecalibratorNode(Node):
             same_lens = self._lens(self.nominal_info) == self._lens(info)
             if self.nominal == cam and same_lens:
                 return
+            problem = None if same_lens or self.calibrator is None else self._set_lens(info)
+            if problem:
+                self._log_throttled("warning", f"ignoring nominal camera_info: {problem}")
+                return
             first = self.nominal is None
             self.nominal, self.nominal_info = cam, info
             if self.calibrator is not None:
-                if not same_lens:
-                    self._set_lens(info)
                 self.calibrator.set_nominal(cam)
                 self.get_logger().info(f"nominal camera_info changed: {_fmt(cam)} (bounds follow it)")
                 return
@@ -577,20 +579,26 @@ class RecalibratorNode(Node):
 
     # -- output ----------------------------------------------------------------------------------------------
     def _lens(self, info: dict | None = None):
-        """The LensDistortion of `info` (default: the nominal's), None for none or a fisheye camera_model."""
+        """The LensDistortion of `info` (default: the nominal's), None for none or a fisheye camera_model.
+        UserError (one line) for a lens the configured estimator cannot hold."""
+        from selfcal_ros.core.calibrator import check_distortion
         from selfcal_ros.core.distortion import LensDistortion
 
         info = self.nominal_info if info is None else info
         if not info or self.params["camera_model"] != "pinhole":
             return None
-        return LensDistortion.from_camera_info(info)
+        lens = LensDistortion.from_camera_info(info)
+        check_distortion(lens, str(self.params.get("estimator", "auto")))
+        return lens
 
-    def _set_lens(self, info: dict) -> None:
-        """A new nominal D reaches the running calibrator (a one-line warning if its estimator cannot hold it)."""
+    def _set_lens(self, info: dict) -> str | None:
+        """A new nominal D reaches the running calibrator -> None, or why its estimator cannot hold it (the
+        calibrator keeps its lens)."""
         try:
             self.calibrator.set_distortion(self._lens(info))
         except UserError as e:
-            self._log_throttled("warning", f"distortion not applied: {e}")
+            return str(e)
+        return None
 
     def _distortion(self) -> tuple[list[float], str]:
         info = self.nominal_info or {}
@@ -730,9 +738,12 @@ class RecalibratorNode(Node):
             response.success, response.status_message = False, f"refused: {e}"
             return response
         with self._lock:
+            problem = self._set_lens(info) if self.calibrator is not None else None
+            if problem:
+                response.success, response.status_message = False, f"refused: {problem}"
+                return response
             self.nominal_info = info
             if self.calibrator is not None:
-                self._set_lens(info)
                 self.calibrator.set_reference(cam)
             else:
                 self.start_camera = cam

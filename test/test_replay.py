@@ -43,13 +43,12 @@ def replay(bag: Path, tmp: Path, *extra: str) -> dict:
     return r
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_turns_recalibrate_a_15_percent_wrong_nominal(tmp_path, seed):
-    """Three scenes and error directions (seed 2's nominal is 15 % short), the default (window) estimator.
-    Measured (bench/results/window.json): fx -0.35 / +0.11 / -0.21 %; cx and cy keep the nominal's -9.4 / +9.4 px
-    and +2.7 px (at 640x192 their inflated sigma is above max_sigma_px, and 1.4 deg of pitch does not observe cy),
-    about 20 s each."""
-    r = replay(synth(tmp_path, "turns", 60, seed=seed), tmp_path, "--params", SYNTH)
+def test_turns_recalibrate_a_15_percent_short_nominal(tmp_path):
+    """Seed 2, whose nominal is 15 % short (test_window.py replays seed 0, 15 % long; the other seeds are in
+    bench/results/window.json), through the default (window) estimator with the report's plot. Measured: fx
+    -0.21 %; cx and cy keep the nominal's +9.4 and +2.7 px (at 640x192 their inflated sigma is above
+    max_sigma_px, and 1.4 deg of pitch does not observe cy)."""
+    r = replay(synth(tmp_path, "turns", 60, seed=2), tmp_path, "--params", SYNTH)
     assert abs(r["initial_error"]["fx_pct"]) == pytest.approx(15.0, abs=0.01)
     e, e0 = r["error"], r["initial_error"]
     assert abs(e["fx_pct"]) < 2.0 and abs(e["fy_pct"]) < 2.0, r["final"]

@@ -188,6 +188,19 @@ def photometric_loss(frames: torch.Tensor, depth: torch.Tensor, T_prev: torch.Te
     return per.mean() if reduce else per
 
 
+def check_distortion(distortion: LensDistortion | None, estimator: str) -> None:
+    """UserError (one line) when `estimator` (window, bundle, photometric; auto = window for a pinhole) cannot
+    hold this lens: an estimator that ignored it would learn a K biased by the lens."""
+    if distortion is None:
+        return
+    if estimator not in ("window", "auto"):
+        raise UserError(f"camera_info has {distortion.model} distortion D, which only estimator window models "
+                        f"(estimator is {estimator}); use estimator auto or window")
+    if not CalKind.supports(distortion):
+        raise UserError(f"camera_info D {list(distortion.coeffs)} ({distortion.model}): the window estimator "
+                        "models plumb_bob with k3 = 0 only (GTSAM Cal3DS2: k1 k2 p1 p2)")
+
+
 class OnlineCalibrator:
     """add_frame() as frames arrive, run_round() whenever ready(); thread-safe between one producer and one worker.
 
@@ -318,13 +331,8 @@ class OnlineCalibrator:
 
     def set_distortion(self, distortion: LensDistortion | None) -> None:
         """The lens D the raw images have, held while K is learned (None: an undistorted or rectified image).
-        UserError for an estimator that would ignore it: its K would be biased by the lens."""
-        if distortion is not None and self.estimator != "window":
-            raise UserError(f"camera_info has {distortion.model} distortion D, which only estimator window "
-                            f"models (estimator is {self.estimator}); use estimator auto or window")
-        if not CalKind.supports(distortion):
-            raise UserError(f"camera_info D {list(distortion.coeffs)} ({distortion.model}): the window estimator "
-                            "models plumb_bob with k3 = 0 only (GTSAM Cal3DS2: k1 k2 p1 p2)")
+        UserError for a lens the estimator cannot hold (check_distortion)."""
+        check_distortion(distortion, self.estimator)
         self.window.set_lens(distortion)
 
     def set_reference(self, camera: Camera) -> None:
