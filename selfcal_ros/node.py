@@ -331,16 +331,15 @@ class RecalibratorNode(Node):
             self._log_throttled("warning", f"ignoring nominal camera_info: {e}")
             return
         with self._lock:
-            same_lens = self._lens(self.nominal_info) == self._lens(info)
+            # the raw D, not a parsed lens: this runs for every frame's camera_info (_camera_from_info checked it)
+            same_lens = _lens_key(self.nominal_info) == _lens_key(info)
             if self.nominal == cam and same_lens:
-                return
-            problem = None if same_lens or self.calibrator is None else self._set_lens(info)
-            if problem:
-                self._log_throttled("warning", f"ignoring nominal camera_info: {problem}")
                 return
             first = self.nominal is None
             self.nominal, self.nominal_info = cam, info
             if self.calibrator is not None:
+                if not same_lens:
+                    self.calibrator.set_distortion(self._lens(info))
                 self.calibrator.set_nominal(cam)
                 self.get_logger().info(f"nominal camera_info changed: {_fmt(cam)} (bounds follow it)")
                 return
@@ -591,15 +590,6 @@ class RecalibratorNode(Node):
         check_distortion(lens, str(self.params.get("estimator", "auto")))
         return lens
 
-    def _set_lens(self, info: dict) -> str | None:
-        """A new nominal D reaches the running calibrator -> None, or why its estimator cannot hold it (the
-        calibrator keeps its lens)."""
-        try:
-            self.calibrator.set_distortion(self._lens(info))
-        except UserError as e:
-            return str(e)
-        return None
-
     def _distortion(self) -> tuple[list[float], str]:
         info = self.nominal_info or {}
         return list(info.get("d") or [0.0] * 5), str(info.get("distortion_model") or "plumb_bob")
@@ -738,12 +728,9 @@ class RecalibratorNode(Node):
             response.success, response.status_message = False, f"refused: {e}"
             return response
         with self._lock:
-            problem = self._set_lens(info) if self.calibrator is not None else None
-            if problem:
-                response.success, response.status_message = False, f"refused: {problem}"
-                return response
             self.nominal_info = info
             if self.calibrator is not None:
+                self.calibrator.set_distortion(self._lens(info))   # checked by _camera_from_info above
                 self.calibrator.set_reference(cam)
             else:
                 self.start_camera = cam
@@ -754,6 +741,12 @@ class RecalibratorNode(Node):
         response.success = ok
         response.status_message = f"reference set to {_fmt(cam)}" + ("" if ok else " (not persisted)")
         return response
+
+
+def _lens_key(info: dict | None) -> tuple:
+    """A CameraInfo's distortion as plain data, for comparing two of them without parsing."""
+    info = info or {}
+    return str(info.get("distortion_model") or "plumb_bob"), tuple(info.get("d") or ())
 
 
 def _fmt(cam) -> str:
