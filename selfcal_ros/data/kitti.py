@@ -101,8 +101,13 @@ def camera_intrinsics(calib: dict[str, np.ndarray], camera: int,
     K = P.reshape(3, 4)[:, :3].copy()
     if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
         raise UserError(f"{source}: {key} has invalid focal lengths")
-    size = calib.get(f"S_rect_0{camera}")
-    return K, (int(round(size[0])), int(round(size[1]))) if size is not None and size.size == 2 else None
+    return K, _size(calib, f"S_rect_0{camera}")
+
+
+def _size(calib: dict[str, np.ndarray], key: str) -> tuple[int, int] | None:
+    """(width, height) from a calib file's S_* entry, None when it has none."""
+    size = calib.get(key)
+    return (int(round(size[0])), int(round(size[1]))) if size is not None and size.size == 2 else None
 
 
 def raw_intrinsics(calib: dict[str, np.ndarray], camera: int, source: str = "calib"
@@ -114,9 +119,7 @@ def raw_intrinsics(calib: dict[str, np.ndarray], camera: int, source: str = "cal
     K = K.reshape(3, 3).copy()
     if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0 or not np.all(np.isfinite(D)):
         raise UserError(f"{source}: K_0{camera} / D_0{camera} are invalid")
-    size = calib.get(f"S_0{camera}")
-    return K, [float(x) for x in D], (int(round(size[0])), int(round(size[1]))) if size is not None and \
-        size.size == 2 else None
+    return K, [float(x) for x in D], _size(calib, f"S_0{camera}")
 
 
 def find_calib(drive_dir: Path) -> Path:
