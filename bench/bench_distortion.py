@@ -1,10 +1,11 @@
-"""A lens with distortion, side by side: selfcal with the D held, selfcal with the D left out (the old behaviour),
-COLMAP with a lens model (OPENCV: fx, fy, cx, cy, k1, k2, p1, p2 refined) and COLMAP as a pinhole, on the same
-distorted frames.
+"""A lens with distortion, side by side: selfcal with the D held, selfcal with k1, k2 refined from a nominal k1
+30 % off (refine_distortion), selfcal with the D left out (the old behaviour), COLMAP with a lens model (OPENCV:
+fx, fy, cx, cy, k1, k2, p1, p2 refined) and COLMAP as a pinhole, on the same distorted frames.
 
 Synthetic turns (60 frames) through a plumb_bob lens k1 -0.28, k2 0.07 (EuRoC-like), the nominal's focal 15 %
-long, its principal point and (for "held") its D the true ones. Cases: seed 0 at 640x192 and seed 21 at 1242x375.
-Writes bench/results/distortion.json with the commit, command, date, machine and load.
+long, its principal point the true one, its D the true one ("held") or with k1 x 0.7 ("refine"). Cases: seeds 0-4
+at 640x192 and seed 21 at 1242x375; the D-ignored run and COLMAP on seed 0 and seed 21 only. Writes
+bench/results/distortion.json with the commit, command, date, machine and load.
 
     python bench/bench_distortion.py [--no-colmap] [--out FILE]
 """
@@ -25,8 +26,10 @@ from bench_starts import _replay  # noqa: E402
 from colmap import KEYS, run_colmap  # noqa: E402
 from measure import cpu_model  # noqa: E402
 
-CASES = ((0, 640, 192), (21, 1242, 375))
+CASES = ((0, 640, 192), (1, 640, 192), (2, 640, 192), (3, 640, 192), (4, 640, 192), (21, 1242, 375))
+FULL = {0, 21}               # seeds that also get the D-ignored run and COLMAP
 D = (-0.28, 0.07, 0.0, 0.0, 0.0)
+K1_SCALE = 0.7               # refine: the nominal's k1 30 % off
 
 
 def main() -> int:
@@ -37,10 +40,16 @@ def main() -> int:
     from selfcal_ros.core.distortion import LensDistortion
     from selfcal_ros.data.synthetic import generate, write_bag
 
+    import yaml
+
     lens = LensDistortion("plumb_bob", D)
     rows = []
     with tempfile.TemporaryDirectory() as td:
         tmp = Path(td)
+        doc = yaml.safe_load((REPO / "launch_configs" / "synthetic.yaml").read_text())
+        doc["recalibrator"]["ros__parameters"]["refine_distortion"] = True
+        refine_params = tmp / "refine.yaml"
+        refine_params.write_text(yaml.safe_dump(doc))
         for seed, w, h in CASES:
             seq = generate("turns", 60, seed, w, h, distortion=lens)
             K = seq.K
@@ -49,13 +58,17 @@ def main() -> int:
             seq.K_nominal[0, 0] *= 1.15
             seq.K_nominal[1, 1] *= 1.15
             row: dict = {"seed": seed, "size": [w, h], "d": list(D)}
-            for name, keep in (("selfcal_d_held", True), ("selfcal_d_ignored", False)):
-                seq.distortion = lens if keep else None        # what the bag's camera_info says
+            runs = [("selfcal_d_held", lens, None, "synthetic.yaml"),
+                    ("selfcal_refine", lens, lens.with_radial(K1_SCALE * D[0], D[1]), str(refine_params))]
+            if seed in FULL:
+                runs.append(("selfcal_d_ignored", None, None, "synthetic.yaml"))
+            for name, d, nominal_d, params in runs:
+                seq.distortion, seq.distortion_nominal = d, nominal_d    # what the bag's camera_infos say
                 r, wall = _replay(write_bag(seq, tmp / f"{name}_{seed}.mcap", overwrite=True),
-                                  tmp / f"{name}_{seed}.json")
+                                  tmp / f"{name}_{seed}.json", params)
                 row[name] = {"error": r["error"], "accepted": sum(g["accepted"] for g in r["gate"]),
-                             "wall_s": round(wall, 1), "reason": r["reason"][:120]}
-            if not args.no_colmap:
+                             "wall_s": round(wall, 1), "reason": r["reason"][:120], "published_d": r["distortion"]}
+            if not args.no_colmap and seed in FULL:
                 nominal = {"fx": seq.K_nominal[0, 0], "fy": seq.K_nominal[1, 1], "cx": K[0, 2], "cy": K[1, 2]}
                 for model in ("OPENCV", "PINHOLE"):
                     c = run_colmap(seq.images, nominal, truth, tmp / f"colmap_{model}_{seed}", timeout_s=900.0,
@@ -69,7 +82,8 @@ def main() -> int:
     commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
     doc = {"commit": commit, "command": "python bench/bench_distortion.py " + " ".join(sys.argv[1:]),
            "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "machine": cpu_model(),
-           "loadavg": os.getloadavg(), "motion": "turns", "frames": 60, "nominal": "focal x 1.15, pp and D true",
+           "loadavg": os.getloadavg(), "motion": "turns", "frames": 60,
+           "nominal": f"focal x 1.15, pp true, D true (held) or k1 x {K1_SCALE} (refine)",
            "keys": list(KEYS), "rows": rows}
     Path(args.out).write_text(json.dumps(doc, indent=1) + "\n")
     print(f"wrote {args.out}")

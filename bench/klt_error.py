@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from selfcal_ros.core.calib.tracks import _LK, normalise_grey
+from selfcal_ros.core.distortion import LensDistortion
 from selfcal_ros.data.synthetic import generate
 
 
@@ -24,20 +25,27 @@ def main() -> int:
     ap.add_argument("--W", type=int, default=1242)
     ap.add_argument("--H", type=int, default=375)
     ap.add_argument("--pairs", type=int, default=10)
+    ap.add_argument("--lens", default=None, metavar="K1,K2", help="frames through a plumb_bob lens")
     a = ap.parse_args()
-    seq = generate(a.motion, a.pairs + 1, 0, a.W, a.H)
+    lens = LensDistortion("plumb_bob", (*map(float, a.lens.split(",")), 0.0, 0.0, 0.0)) if a.lens else None
+    seq = generate(a.motion, a.pairs + 1, 0, a.W, a.H, distortion=lens)
     K, Ki = seq.K, np.linalg.inv(seq.K)
-    errs, flows = [], []
+    errs, flows, starts = [], [], []
     for i in range(a.pairs):
         g0, g1 = (normalise_grey(cv2.cvtColor(seq.images[j], cv2.COLOR_RGB2GRAY)) for j in (i, i + 1))
         p = np.round(cv2.goodFeaturesToTrack(g0, 600, 0.005, 12, blockSize=7).reshape(-1, 2)).astype(np.float32)
         q, st, _ = cv2.calcOpticalFlowPyrLK(g0, g1, p.reshape(-1, 1, 2), None, **_LK)
         d = seq.depth[i][p[:, 1].astype(int), p[:, 0].astype(int)]
-        X = np.linalg.inv(seq.poses[i + 1]) @ seq.poses[i] @ np.r_[(Ki @ np.c_[p, np.ones(len(p))].T) * d,
+        und = p if lens is None else lens.undistort(p, K)
+        X = np.linalg.inv(seq.poses[i + 1]) @ seq.poses[i] @ np.r_[(Ki @ np.c_[und, np.ones(len(p))].T) * d,
                                                                    np.ones((1, len(p)))]
-        t = (K @ X[:3]).T
-        t = t[:, :2] / t[:, 2:3]
+        if lens is None:
+            t = (K @ X[:3]).T
+            t = t[:, :2] / t[:, 2:3]
+        else:
+            t = lens.project(X[:3].T, K)
         ok = st.reshape(-1) == 1
+        starts.append(p[ok])
         errs.append(q.reshape(-1, 2)[ok] - t[ok])
         flows.append(t[ok] - p[ok])
     e, f = np.concatenate(errs), np.concatenate(flows)
@@ -47,6 +55,13 @@ def main() -> int:
     flow = float(np.median(np.linalg.norm(f, axis=1)))
     print(f"{len(n)} tracks: median |error| {np.median(n):.3f} px, median flow {flow:.1f} px, "
           f"median error along the flow {np.median(along):+.4f} px, inlier mean (x, y) {e[inl].mean(0).round(4)}")
+    # error along the radius from the image centre (a lens' radial term would show here), by radius
+    off = np.concatenate(starts)[inl] - np.array([K[0, 2], K[1, 2]])
+    rad = np.linalg.norm(off, axis=1)
+    radial = (e[inl] * off).sum(1) / np.maximum(rad, 1e-9)
+    for lo, hi in ((0, 0.25), (0.25, 0.5), (0.5, 0.75), (0.75, 1.01)):
+        sel = (rad >= lo * rad.max()) & (rad < hi * rad.max())
+        print(f"  radius {lo:.2f}-{hi:.2f} of max: {sel.sum()} tracks, mean radial error {radial[sel].mean():+.4f} px")
     return 0
 
 

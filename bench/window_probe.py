@@ -21,6 +21,7 @@ import torch
 from selfcal_ros.core.calib.tracks import TrackerConfig, WindowTracker
 from selfcal_ros.core.calib.window_estimator import WindowEstimator
 from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.distortion import DistortedPinhole, LensDistortion
 from selfcal_ros.core.keyframes import Keyframe
 from selfcal_ros.data.synthetic import generate
 
@@ -46,7 +47,11 @@ def main() -> int:
     ap.add_argument("--rotate", type=float, default=None, metavar="YAW",
                     help="synthetic frames through the same +-YAW deg turn as --kitti-rotated")
     ap.add_argument("--no-crop", action="store_true", help="with --kitti-rotated: keep the black border")
+    ap.add_argument("--lens", default=None, metavar="K1,K2", help="synthetic frames through a plumb_bob lens")
+    ap.add_argument("--refine", type=float, default=None, metavar="SCALE",
+                    help="with --lens: refine k1, k2 from SCALE x the true ones (else D is held at the truth)")
     a = ap.parse_args()
+    lens = (LensDistortion("plumb_bob", (*map(float, a.lens.split(",")), 0.0, 0.0, 0.0)) if a.lens else None)
     if a.kitti_rotated is not None:
         from bench_kitti_rotated import rotated_frames
 
@@ -59,7 +64,7 @@ def main() -> int:
         H, W = images[0].shape[:2]
         truth = PinholeCamera(W, H, 721.5377, 721.5377, 609.5593, 172.8540)
     else:
-        seq = generate(a.motion, a.N, a.seed, a.W, a.H)
+        seq = generate(a.motion, a.N, a.seed, a.W, a.H, distortion=lens)
         images, K, W, H = seq.images, seq.K, a.W, a.H
         if a.rotate is not None:
             from bench_kitti_rotated import rotate_frames
@@ -68,7 +73,9 @@ def main() -> int:
             H, W = images[0].shape[:2]
         truth = PinholeCamera(W, H, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
     start = PinholeCamera(W, H, truth.fx * a.start, truth.fy * a.start, truth.cx + a.dcx, truth.cy + a.dcy)
-    est = WindowEstimator()
+    est = WindowEstimator(distortion=lens, refine_distortion=a.refine is not None)
+    if a.refine is not None:
+        start = DistortedPinhole.of(start, lens.with_radial(a.refine * lens.coeffs[0], a.refine * lens.coeffs[1]))
     est.tracker = WindowTracker(TrackerConfig(max_track_age=a.track_age, max_corners=a.corners), est.window)
 
     def depth(x: torch.Tensor) -> torch.Tensor:
@@ -90,6 +97,8 @@ def main() -> int:
               f"{s['cx']:.2f} {s['cy']:.2f} lm {r.landmarks} rms {r.rms_px:.2f} "
               f"obs {''.join(k for k, v in ev.observed.items() if v)} "
               f"exc y{ev.excitation['yaw']:.1f}/p{ev.excitation['pitch']:.1f} "
+              + (f"k1 {c.lens.coeffs[0] - lens.coeffs[0]:+.4f} k2 {c.lens.coeffs[1] - lens.coeffs[1]:+.4f} "
+                 f"sig {s['k1']:.2f}px " if a.refine is not None else "") +
               f"AB c {est.held_out_cost(c):.4f} p {est.held_out_cost(start):.4f} t {est.held_out_cost(truth):.4f}",
               flush=True)
     print(f"total {time.time() - t0:.1f} s")

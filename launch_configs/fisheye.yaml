@@ -17,6 +17,7 @@ recalibrator:
     min_window_rotation_deg: 5.0
     max_sigma_px: 4.0
     ba_shape: false
+    refine_distortion: false
     track_max_width: 1280
     ba_prior_weight: 0.01
     ba_huber_px: 1.0

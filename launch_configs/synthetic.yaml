@@ -10,6 +10,7 @@ recalibrator:
     net_height: 0
     estimator: auto
     ba_shape: false
+    refine_distortion: false
     track_max_width: 1280
     ba_prior_weight: 0.01
     ba_huber_px: 1.0

@@ -263,6 +263,14 @@ class RecalibratorNode(Node):
                 kept = f"could not set it aside ({oe.strerror})"
             self._log("warning", f"calibration file unusable ({e}); starting from the nominal K, {kept}")
             return
+        if model == "pinhole" and self.params.get("refine_distortion"):   # the saved D is what was learned
+            from selfcal_ros.core.distortion import NO_LENS, DistortedPinhole, LensDistortion
+
+            try:
+                cam = DistortedPinhole.of(cam, LensDistortion.from_camera_info(info) or NO_LENS)
+            except UserError as e:
+                self._log("warning", f"calibration file D unusable ({e}); starting from the nominal K")
+                return
         self.start_camera = self.published = cam
         self.nominal_info = {k: info[k] for k in ("d", "distortion_model")}
         self.state = "resumed"
@@ -587,10 +595,14 @@ class RecalibratorNode(Node):
         if not info or self.params["camera_model"] != "pinhole":
             return None
         lens = LensDistortion.from_camera_info(info)
-        check_distortion(lens, str(self.params.get("estimator", "auto")))
+        check_distortion(lens, str(self.params.get("estimator", "auto")), bool(self.params.get("refine_distortion")))
         return lens
 
-    def _distortion(self) -> tuple[list[float], str]:
+    def _distortion(self, cam=None) -> tuple[list[float], str]:
+        """The D published with `cam`: its own lens when refined (refine_distortion), else the nominal's."""
+        lens = getattr(cam, "lens", None)
+        if lens is not None:
+            return list(lens.coeffs), lens.model
         info = self.nominal_info or {}
         return list(info.get("d") or [0.0] * 5), str(info.get("distortion_model") or "plumb_bob")
 
@@ -605,7 +617,7 @@ class RecalibratorNode(Node):
         if hasattr(cam, "camera_info_and_residual"):   # a fisheye: equidistant K, D fitted over its field of view
             info, self.fit_rms_px = cam.camera_info_and_residual(self.frame_id)
         else:
-            d, model = self._distortion()
+            d, model = self._distortion(cam)
             info = cam.to_camera_info(d, model)
         msg = dict_to_camera_info(info, sec_to_stamp(t) if t is not None else
                                   self.get_clock().now().to_msg(), self.frame_id)
@@ -615,7 +627,7 @@ class RecalibratorNode(Node):
 
     def _persist(self, cam) -> bool:
         """Atomic write (temp file, fsync, rename): a crash or power cut leaves the old or the new file."""
-        d, model = self._distortion()
+        d, model = self._distortion(cam)
         try:
             if hasattr(cam, "camera_info_and_residual"):   # a fisheye: equidistant K, D plus the native block
                 cam.save_yaml(self.calib_file, self.params["camera_name"])

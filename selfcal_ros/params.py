@@ -48,6 +48,9 @@ PARAMS: tuple[ParamSpec, ...] = (
               "may change", 0.01, 1000.0),
     ParamSpec("ba_shape", False, "Bundle estimator, fisheye: also learn the shape parameters (alpha, beta, xi); "
               "off = they keep the published values (fx and the shape trade, see the README)"),
+    ParamSpec("refine_distortion", False, "Window estimator, pinhole: also estimate the lens' k1, k2 (plumb_bob; p1, "
+              "p2 held); published with K as CameraInfo D, gated by the pixels they move the image rim. Off = the "
+              "nominal D is held"),
     ParamSpec("track_max_width", 1280, "Window and bundle estimators: corners are tracked at the image size, "
               "downscaled to at "
               "most this width; 0 = always the image size", 0, 16384, read_only=True),

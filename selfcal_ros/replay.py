@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.distortion import NO_LENS, DistortedPinhole, LensDistortion
 from selfcal_ros.core.fisheye_camera import EQUIDISTANT, FisheyeCamera, camera_from_info
 from selfcal_ros.errors import UserError
 
@@ -60,7 +61,6 @@ def replay(bag: str | Path, params: dict[str, Any], log: Callable[[str], None] |
     """Run the calibrator over `bag` with node parameters `params` -> report dict (DESIGN.md §3 schema)."""
     import torch
 
-    from selfcal_ros.core.distortion import LensDistortion
     from selfcal_ros.data.bags import INFO_TOPIC, TRUTH_TOPIC, read_camera_info, read_frames
     from selfcal_ros.loading import calibrator_from_params
 
@@ -78,6 +78,8 @@ def replay(bag: str | Path, params: dict[str, Any], log: Callable[[str], None] |
             + " ".join(f"{k} {v:.4f}" for k, v in nominal.as_dict().items()) + f" (fit RMS {nominal.fit_rms_px:.3f} px)")
     lens = LensDistortion.from_camera_info(info) if camera_model == "pinhole" else None
     cal = calibrator_from_params(params, nominal, distortion=lens)
+    if truth is not None and isinstance(cal.nominal, DistortedPinhole):   # refine_distortion: k1, k2 are judged too
+        truth = DistortedPinhole.of(truth, LensDistortion.from_camera_info(truth_info) or NO_LENS)
     per_round, idle = params["keyframes_per_round"], params["idle_rounds"]
     published: list[dict[str, Any]] = []
     gate: list[dict[str, Any]] = []
@@ -115,6 +117,7 @@ def replay(bag: str | Path, params: dict[str, Any], log: Callable[[str], None] |
             break
         run(t_end)
     size = cal.image_size
+    nominal = cal.nominal
     initial = nominal.scaled(*size) if size else nominal
     final = cal.published if size else None
     truth_img = truth.scaled(*size) if (truth and size) else truth
@@ -135,8 +138,13 @@ def replay(bag: str | Path, params: dict[str, Any], log: Callable[[str], None] |
             "camera_model": camera_model,
             "nominal_fit_rms_px": getattr(nominal, "fit_rms_px", None),   # equidistant -> model conversion
             "equidistant": _equidistant(final),
-            # what the node publishes with the K: the nominal's D, held (pinhole)
-            "distortion": ({"model": lens.model, "d": list(lens.coeffs)} if lens else None)}
+            # what the node publishes with the K: the nominal's D, held, or the refined one (pinhole)
+            "distortion": _distortion(final or cal.published, lens)}
+
+
+def _distortion(cam: Camera, held) -> dict[str, Any] | None:
+    lens = cam.lens if isinstance(cam, DistortedPinhole) else held
+    return {"model": lens.model, "d": list(lens.coeffs)} if lens else None
 
 
 def write_report(report: dict[str, Any], path: str | Path) -> None:

@@ -58,6 +58,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     for name, what in (("k1", "radial"), ("k2", "radial"), ("p1", "tangential"), ("p2", "tangential"),
                        ("k3", "radial")):
         p.add_argument(f"--{name}", type=float, default=0.0, help=f"plumb_bob {what} coefficient (default 0)")
+    for name in ("k1", "k2"):
+        p.add_argument(f"--nominal-{name}", type=float, default=None,
+                       help=f"the nominal camera_info's {name}, when it is to be wrong (default: the lens' own; a "
+                       "bag to try refine_distortion on)")
     p.add_argument("--format", choices=("bag", "kitti"), default="bag", help="output format (default bag)")
     p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap", help="bag storage (default mcap)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output bag")
@@ -93,11 +97,16 @@ def run(args: argparse.Namespace) -> int:
         if args.distortion == "plumb_bob" else None
     if args.distortion == "plumb_bob" and (lens is None or args.format != "bag"):
         raise UserError("--distortion plumb_bob needs a non-zero --k1 ... and --format bag")
+    wrong = {n: getattr(args, f"nominal_{n}") for n in ("k1", "k2")}
+    if lens is None and any(v is not None for v in wrong.values()):
+        raise UserError("--nominal-k1/--nominal-k2 need --distortion plumb_bob")
+    nominal_lens = (lens.with_radial(*(lens.coeffs[i] if v is None else v for i, v in enumerate(wrong.values())))
+                    if lens is not None and any(v is not None for v in wrong.values()) else None)
     try:
         r = SyntheticRenderer(args.motion, args.frames, args.seed, width, height, args.fx, args.fy,
                               args.cx, args.cy, args.pitch_roll, args.nominal_error, args.camera_model,
                               args.alpha, args.beta, args.xi, args.fov, args.movers, args.noise, args.exposure,
-                              args.blur, lens)
+                              args.blur, lens, nominal_lens)
     except ValueError as e:
         raise UserError(str(e)) from None
     bar = tqdm(total=len(r), desc="synth", unit="frame", leave=False, disable=None)   # bar on a terminal only
@@ -133,4 +142,6 @@ def _realism(args: argparse.Namespace) -> str:
     on = [f"{k} {getattr(args, k):g}" for k in ("movers", "noise", "exposure", "blur") if getattr(args, k)]
     if args.distortion != "none":
         on.append(f"{args.distortion} D " + " ".join(f"{getattr(args, k):g}" for k in ("k1", "k2", "p1", "p2", "k3")))
+        on += [f"nominal {k} {getattr(args, f'nominal_{k}'):g}" for k in ("k1", "k2")
+               if getattr(args, f"nominal_{k}") is not None]
     return f", {', '.join(on)}" if on else ""

@@ -34,7 +34,7 @@ from selfcal_ros.core.fisheye_camera import FisheyeCamera, lens_mask_from_max
 from selfcal_ros.core.fisheye_pose import pnp_pose_model, rotation_rates_model
 from selfcal_ros.core.calib.window_ba import CalKind
 from selfcal_ros.core.calib.window_estimator import WindowEstimator
-from selfcal_ros.core.distortion import LensDistortion
+from selfcal_ros.core.distortion import NO_LENS, DistortedPinhole, LensDistortion
 from selfcal_ros.core.gate import PARAM_NAMES, ConfidenceGate, GateConfig, GateDecision, HoldReason, observability
 from selfcal_ros.core.geometry import pixel_grid, pose_from_axisangle_translation, warp, warp_model
 from selfcal_ros.core.keyframes import (Keyframe, KeyframeSelector, Triplet, TripletBuffer, frame_problem,
@@ -70,6 +70,9 @@ class CalibratorConfig:
     # fx and the shape trade (DS: axial focal fx / (1 + xi)); measured, DS 640x480, 38 triplets, 10 % nominal:
     # 1-sigma of fx 2.4 % with the shape free (fx +3.6 %, true depth) against 0.34 % held (fx -0.4 %, learned depth).
     ba_shape: bool = False
+    # Window estimator, pinhole: also estimate the lens' k1, k2 (the rest of D held); the gate treats them like a
+    # fisheye's shape, by the pixels they move the image rim. Off: the nominal D is held.
+    refine_distortion: bool = False
     track_max_width: int = 1280         # corners are tracked at the image size, downscaled to at most this width
     ba_prior_weight: float = 0.01       # (log z - log z_depth_net)^2 against a squared pixel, per corner
     ba_huber_px: float = 1.0            # robust threshold of the reprojection error, tracking pixels
@@ -188,9 +191,11 @@ def photometric_loss(frames: torch.Tensor, depth: torch.Tensor, T_prev: torch.Te
     return per.mean() if reduce else per
 
 
-def check_distortion(distortion: LensDistortion | None, estimator: str) -> None:
+def check_distortion(distortion: LensDistortion | None, estimator: str, refine: bool = False) -> None:
     """UserError (one line) when `estimator` (window, bundle, photometric; auto = window for a pinhole) cannot
-    hold this lens: an estimator that ignored it would learn a K biased by the lens."""
+    hold this lens (an estimator that ignored it would learn a K biased by the lens), or refine it."""
+    if refine and estimator not in ("window", "auto"):
+        raise UserError(f"refine_distortion needs estimator window or auto (estimator is {estimator})")
     if distortion is None:
         return
     if estimator not in ("window", "auto"):
@@ -239,19 +244,23 @@ class OnlineCalibrator:
             raise UserError(f"estimator must be auto, window, bundle or photometric, got {cfg.estimator!r}")
         if self.estimator == "window" and self.fisheye:
             raise UserError("estimator window is pinhole-only for now; use auto or bundle for a fisheye camera_model")
+        if cfg.refine_distortion and self.fisheye:
+            raise UserError("refine_distortion is for camera_model pinhole (a fisheye's shape: ba_shape)")
         self.window = WindowEstimator(window=cfg.window_keyframes, holdout_every=cfg.holdout_every,
                                       min_rotation_deg=cfg.min_window_rotation_deg,
                                       max_sigma_focal=cfg.gate.max_uncertainty, max_sigma_px=cfg.max_sigma_px,
-                                      aspect_tie=cfg.aspect_tie)
-        self.set_distortion(distortion)
+                                      aspect_tie=cfg.aspect_tie, refine_distortion=cfg.refine_distortion)
+        check_distortion(distortion, self.estimator, cfg.refine_distortion)
+        self.window.set_lens(distortion)
+        self.nominal = self._lensed(nominal)
         self.image_size: tuple[int, int] | None = None  # (width, height) of the incoming images
-        self.published = start or nominal
+        self.published = self._lensed(start) or self.nominal
         self._lock = threading.RLock()          # buffer and published K (held briefly)
         self._round_lock = threading.Lock()     # a whole round; reset() waits for the running round to end
         self._events: deque[str] = deque(maxlen=100)
         self.selector = KeyframeSelector(cfg.min_keyframe_motion_px)
         self.buffer = TripletBuffer(cfg.buffer_size, cfg.max_time_gap_s, cfg.holdout_every)
-        self.gate = ConfidenceGate(cfg.gate, nominal)
+        self.gate = ConfidenceGate(cfg.gate, self.nominal)
         self.frames_seen = 0
         self.keyframes = 0
         self.keyframes_since_round = 0
@@ -273,8 +282,15 @@ class OnlineCalibrator:
 
     @property
     def param_names(self) -> tuple[str, ...]:
-        """fx, fy, cx, cy, then the fisheye model's shape parameters."""
-        return self.camera_model.param_names
+        """fx, fy, cx, cy, then the fisheye model's shape parameters (or a refined lens' k1, k2)."""
+        return tuple(self.nominal.as_dict()) if self.config.refine_distortion else self.camera_model.param_names
+
+    def _lensed(self, cam: Camera | None) -> Camera | None:
+        """With refine_distortion, a pinhole camera carries its lens: its own when it has one, else the held D
+        (a zero D without one). Unchanged otherwise."""
+        if cam is None or not self.config.refine_distortion or isinstance(cam, DistortedPinhole):
+            return cam
+        return DistortedPinhole.of(cam, self.window.distortion or NO_LENS)
 
     def _reset_learning(self, start: Camera) -> None:
         """Fresh IntrinsicNet at `start`, pose decoder back to the checkpoint, new optimiser and RNG."""
@@ -283,16 +299,15 @@ class OnlineCalibrator:
         self.decoder = self.model.pose_net.decoder
         for p in self.decoder.parameters():
             p.requires_grad_(True)
-        self.intrinsics = IntrinsicNet(cfg.net_width, cfg.net_height, cfg.camera_model, start,
+        self.intrinsics = IntrinsicNet(cfg.net_width, cfg.net_height, cfg.camera_model,
+                                       start.pinhole if isinstance(start, PinholeCamera) else start,
                                        aspect_tie=cfg.aspect_tie).to(self.device)
         # The principal-point hold is for the photometric estimator (free poses absorb a shift there); the bundle
         # adjustment learns cy from a 29 deg tall image (measured, 8 seeds: median |cy| error 0.9 px from 2.7 px).
         self.held_axes = (narrow_axes(start, cfg.min_principal_point_fov_deg)
                           if self.estimator == "photometric" and not self.fisheye else ())
         self._ba_camera = start.scaled(cfg.net_width, cfg.net_height)   # float64 warm start of the bundle rounds
-        if self.window.bundle is not None:      # the window keeps its tracks, and restarts K from here
-            b = self.window.bundle.camera
-            self.window.bundle.camera = start.scaled(b.width, b.height)
+        self.window.restart_from(start)          # the window keeps its tracks, and restarts K from here
         if self.held_axes:
             self.intrinsics.set_frozen(self.held_axes)
         shape = [self.intrinsics.raw[n] for n in self.intrinsics.names[len(PARAM_NAMES):]]
@@ -317,7 +332,7 @@ class OnlineCalibrator:
         self._check_camera(nominal)
         with self._round_lock, self._lock:
             if nominal is not None:
-                self.nominal = nominal
+                self.nominal = self._lensed(nominal)
             self.gate.nominal = self.nominal
             self.published = self._at_image_size(self.nominal)
             self._reset_learning(self.published)
@@ -326,14 +341,19 @@ class OnlineCalibrator:
         """A new nominal for the plausibility bounds only (the published K and the learning are kept)."""
         self._check_camera(nominal)
         with self._lock:
-            self.nominal = nominal
-            self.gate.nominal = nominal
+            self.nominal = self._lensed(nominal)
+            self.gate.nominal = self.nominal
 
     def set_distortion(self, distortion: LensDistortion | None) -> None:
         """The lens D the raw images have, held while K is learned (None: an undistorted or rectified image).
+        With refine_distortion it is the nominal lens the bounds refer to; the published k1, k2 are kept.
         UserError for a lens the estimator cannot hold (check_distortion)."""
-        check_distortion(distortion, self.estimator)
-        self.window.set_lens(distortion)
+        check_distortion(distortion, self.estimator, self.config.refine_distortion)
+        with self._round_lock, self._lock:
+            self.window.set_lens(distortion)
+            if self.config.refine_distortion:
+                self.nominal = DistortedPinhole.of(self.nominal.pinhole, distortion or NO_LENS)
+                self.gate.nominal = self.nominal
 
     def set_reference(self, camera: Camera) -> None:
         """An external calibration becomes the published K, the nominal the bounds refer to, and the start."""
@@ -745,14 +765,15 @@ class OnlineCalibrator:
             return self._hold(f"hold: {ev}; {_fmt_cam(published)} kept", stamp)
         # A solve that ran off (implausible focal) is no warm start for the next round.
         if abs(ev.candidate.fx / self.nominal.scaled(*size).fx - 1) > cfg.gate.max_deviation:
-            self.window.bundle.camera = published.scaled(self.window.bundle.camera.width,
-                                                         self.window.bundle.camera.height)
-        self.intrinsics.set_camera(ev.candidate.scaled(cfg.net_width, cfg.net_height))
+            self.window.restart_from(published)
+        self.intrinsics.set_camera(ev.candidate.pinhole.scaled(cfg.net_width, cfg.net_height))
         rates = {"yaw": ev.excitation["yaw_rate"], "pitch": ev.excitation["pitch_rate"]}
         decision = self.gate.decide(ev.candidate, published, rates, self.window.held_out_cost,
                                     observed=ev.observed, sigma_px=ev.sigma_px, why=ev.why)
         excitation = {**ev.excitation, **{f"sigma_{n}_px": v for n, v in ev.sigma_px.items()},
                       "ms_per_keyframe": ev.ms_per_keyframe, "landmarks": float(ev.result.landmarks)}
+        if cfg.refine_distortion:    # the candidate lens against the published one, px at the image rim
+            excitation["lens_shift_px"] = published.shape_distance_px(ev.candidate)
         with self._lock:
             if decision.accepted and self.image_size == size:
                 self.published = decision.camera

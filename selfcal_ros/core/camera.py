@@ -140,6 +140,20 @@ class PinholeCamera:
     def as_dict(self) -> dict[str, float]:
         return {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy}
 
+    @property
+    def pinhole(self) -> PinholeCamera:
+        """The plain K (a subclass drops what it adds, e.g. a lens)."""
+        return self
+
+    def with_values(self, values: dict[str, float]) -> PinholeCamera:
+        """The same camera with the given parameters replaced (the others kept)."""
+        v = {**self.as_dict(), **values}
+        return PinholeCamera(self.width, self.height, v["fx"], v["fy"], v["cx"], v["cy"])
+
+    def shape_distance_px(self, other: PinholeCamera) -> float:
+        """Pixels a shape difference moves the image by: a plain pinhole has no shape (subclasses do)."""
+        return 0.0
+
     def scaled(self, width: int, height: int) -> PinholeCamera:
         """The same camera for the image resized to (width, height)."""
         sx, sy = width / self.width, height / self.height

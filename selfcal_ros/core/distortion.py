@@ -8,11 +8,12 @@ fixed point. Pure numpy + OpenCV (OpenCV's coefficient order is ROS's: k1 k2 p1 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 
+from selfcal_ros.core.camera import PinholeCamera
 from selfcal_ros.errors import UserError
 
 # CameraInfo distortion_model -> number of D coefficients the model has
@@ -79,4 +80,70 @@ class LensDistortion:
         return np.stack([x[:, 0], x[:, 1], np.ones(len(x))]).reshape(3, height, width).astype(np.float32)
 
 
-__all__ = ["LensDistortion", "MODELS"]
+    def with_radial(self, k1: float, k2: float) -> LensDistortion:
+        """The same lens with k1, k2 replaced (what refine_distortion estimates; the rest of D is held)."""
+        return LensDistortion(self.model, (float(k1), float(k2), *self.coeffs[2:]))
+
+
+NO_LENS = LensDistortion("plumb_bob", (0.0,) * 5)    # refine_distortion's start when the nominal has no D
+LENS_PARAMS = ("k1", "k2")
+
+
+def _rim(width: int, height: int) -> np.ndarray:
+    """(8, 2) the image's corners and edge midpoints (pixel centres): where radial distortion is largest."""
+    u, v = (0.0, 0.5 * (width - 1), width - 1.0), (0.0, 0.5 * (height - 1), height - 1.0)
+    return np.array([(a, b) for a in u for b in v if (a, b) != (u[1], v[1])], np.float64)
+
+
+@dataclass(frozen=True)
+class DistortedPinhole(PinholeCamera):
+    """A pinhole K with the lens D of its raw image, where k1 and k2 are estimated (refine_distortion) and the
+    rest of D rides along. D acts on normalised coordinates, so it is the same at every image size. For the gate,
+    k1 and k2 are shape parameters: measured by the pixels they move the image by (`shape_distance_px`)."""
+    lens: LensDistortion = NO_LENS
+
+    @classmethod
+    def of(cls, cam: PinholeCamera, lens: LensDistortion) -> DistortedPinhole:
+        return cls(cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy, lens)
+
+    @property
+    def pinhole(self) -> PinholeCamera:
+        return PinholeCamera(self.width, self.height, self.fx, self.fy, self.cx, self.cy)
+
+    def as_dict(self) -> dict[str, float]:
+        return {**super().as_dict(), "k1": self.lens.coeffs[0], "k2": self.lens.coeffs[1]}
+
+    def with_values(self, values: dict[str, float]) -> DistortedPinhole:
+        lens = self.lens.with_radial(values.get("k1", self.lens.coeffs[0]), values.get("k2", self.lens.coeffs[1]))
+        return DistortedPinhole.of(self.pinhole.with_values(values), lens)
+
+    def scaled(self, width: int, height: int) -> DistortedPinhole:
+        return DistortedPinhole.of(self.pinhole.scaled(width, height), self.lens)
+
+    def cropped(self, x0: int, y0: int, width: int, height: int) -> DistortedPinhole:
+        return DistortedPinhole.of(self.pinhole.cropped(x0, y0, width, height), self.lens)
+
+    def shape_distance_px(self, other: PinholeCamera) -> float:
+        """Largest pixel distance, over the image's corners and edge midpoints, between where this lens and
+        `other`'s (at this camera's K) put the same rays: what the change of D alone does to the image."""
+        lens_b = other.lens if isinstance(other, DistortedPinhole) else None
+        if lens_b == self.lens:
+            return 0.0
+        rim, K = _rim(self.width, self.height), self.K
+        und = self.lens.undistort(rim, K)
+        moved = lens_b.distort(und, K) if lens_b is not None else und
+        return float(np.linalg.norm(moved - rim, axis=1).max())
+
+    def radial_sigma_px(self, cov: np.ndarray) -> float:
+        """1-sigma (px) of the radial displacement at the image rim for a (2, 2) covariance of (k1, k2):
+        at an undistorted normalised radius r the displacement is f r (dk1 r^2 + dk2 r^4)."""
+        rim, K = _rim(self.width, self.height), self.K
+        x = np.linalg.solve(K, np.c_[self.lens.undistort(rim, K), np.ones(len(rim))].T).T[:, :2]
+        r2 = np.sum(x * x, 1)
+        g = np.stack([r2, r2 * r2], 1)                                   # d(radial factor) / d(k1, k2)
+        lever = np.hypot(self.fx * x[:, 0], self.fy * x[:, 1])          # px per unit of the radial factor
+        var = np.einsum("ni,ij,nj->n", g, np.asarray(cov, np.float64), g)
+        return float(np.max(lever * np.sqrt(np.maximum(var, 0.0))))
+
+
+__all__ = ["DistortedPinhole", "LENS_PARAMS", "LensDistortion", "MODELS", "NO_LENS"]

@@ -101,6 +101,15 @@ class FisheyeCamera:
             raise UserError(f"{model} camera is missing {missing}")
         return cls(model, width, height, tuple(float(values[n]) for n in names), fov_deg)
 
+    def with_values(self, values: dict[str, float]) -> FisheyeCamera:
+        """The same camera with the given parameters replaced (the others kept)."""
+        return FisheyeCamera.from_dict(self.model, self.width, self.height, {**self.as_dict(), **values},
+                                       self.fov_deg)
+
+    def shape_distance_px(self, other: FisheyeCamera) -> float:
+        """See shape_distance_px (module function)."""
+        return shape_distance_px(self, other)
+
     @classmethod
     def default(cls, model: str, width: int, height: int, fov_deg: float = DEFAULT_FOV_DEG,
                 **overrides: float) -> FisheyeCamera:

@@ -96,11 +96,8 @@ def _is_shape(name: str) -> bool:
 
 def _compose(candidate, published, take: dict[str, bool]):
     """Candidate values where `take` is true, published values elsewhere (both at the same image size)."""
-    c, p = candidate.as_dict(), published.as_dict()
-    v = {k: (c[k] if take[k] else p[k]) for k in p}
-    if isinstance(published, PinholeCamera):
-        return PinholeCamera(published.width, published.height, **v)
-    return type(published).from_dict(published.model, published.width, published.height, v, published.fov_deg)
+    c = candidate.as_dict()
+    return published.with_values({k: c[k] for k in published.as_dict() if take[k]})
 
 
 def _deviation(cam, nominal, name: str) -> float:
@@ -113,12 +110,9 @@ def _deviation(cam, nominal, name: str) -> float:
 
 
 def _shape_px(a, b) -> float:
-    """Pixels the shape difference between fisheye cameras a and b moves the image by (0 for pinhole)."""
-    if isinstance(a, PinholeCamera):
-        return 0.0
-    from selfcal_ros.core.fisheye_camera import shape_distance_px   # torch: only for fisheye cameras
-
-    return shape_distance_px(a, b)
+    """Pixels the shape difference between cameras a and b moves the image by (a fisheye's shape, a lens' k1 and
+    k2; 0 for a plain pinhole)."""
+    return a.shape_distance_px(b)
 
 
 def _squash(x: float, half: float) -> float:
@@ -176,6 +170,9 @@ class ConfidenceGate:
             c, p = candidate.as_dict(), published.as_dict()
             for n in PARAM_NAMES:
                 take[n] = take[n] and abs(c[n] - p[n]) >= cfg.min_change_sigmas * sigma_px.get(n, math.inf)
+            shape_px = _shape_px(published, candidate)
+            for n in [n for n in c if _is_shape(n) and n in sigma_px]:   # a lens' k1, k2: by the pixels they move
+                take[n] = take[n] and shape_px >= cfg.min_change_sigmas * sigma_px[n]
             if cfg.aspect_tie:
                 take["fx"] = take["fy"] = take["fx"] or take["fy"]
         proposal = _compose(candidate, published, take)

@@ -61,6 +61,7 @@ class SyntheticSequence:
     camera: Any = None               # FisheyeCamera (truth) for fisheye models
     camera_nominal: Any = None       # FisheyeCamera (what camera_info claims) for fisheye models
     distortion: Any = None           # LensDistortion of a pinhole lens (truth and nominal D alike), None for none
+    distortion_nominal: Any = None   # the nominal's D when it differs from the lens' (a wrong k1 to refine)
 
     @property
     def width(self) -> int:
@@ -84,8 +85,8 @@ class SyntheticSequence:
         `equidistant` with K, D fitted to the native model over its field of view."""
         if self.camera_model != "pinhole":
             return _equidistant_info(self.camera_nominal if nominal else self.camera, frame_id)
-        return _pinhole_info(self.K_nominal if nominal else self.K, self.width, self.height, frame_id,
-                             self.distortion)
+        lens = self.distortion_nominal if nominal and self.distortion_nominal is not None else self.distortion
+        return _pinhole_info(self.K_nominal if nominal else self.K, self.width, self.height, frame_id, lens)
 
 
 def _pinhole_info(K: np.ndarray, width: int, height: int, frame_id: str, distortion: Any) -> dict:
@@ -224,7 +225,7 @@ class SyntheticRenderer:
                  pitch_roll: float = 0.3, nominal_error: float = 0.0, camera_model: str = "pinhole",
                  alpha: float | None = None, beta: float | None = None, xi: float | None = None,
                  fov_deg: float = 190.0, movers: int = 0, noise: float = 0.0, exposure: float = 0.0,
-                 blur: float = 0.0, distortion: Any = None):
+                 blur: float = 0.0, distortion: Any = None, distortion_nominal: Any = None):
         _check(motion, frames, width, height, pitch_roll, nominal_error)
         _check_effects(movers, noise, exposure, blur)
         if camera_model not in CAMERA_MODELS:
@@ -259,6 +260,7 @@ class SyntheticRenderer:
         if distortion is not None and camera_model != "pinhole":
             raise ValueError("a plumb_bob / rational_polynomial lens is for camera_model pinhole")
         self.distortion = distortion
+        self.distortion_nominal = distortion_nominal    # the nominal camera_info's D, when it is not the lens'
         if camera_model == "pinhole" and distortion is not None:
             # The lens' own rays per raw pixel; boxes (movers) are bounded through its projection (which bounds
             # them while the lens' radial profile is monotonic over the view, as for k1 -0.28, k2 0.07).
@@ -306,8 +308,8 @@ class SyntheticRenderer:
         """CameraInfo plain data of the nominal or true camera (fisheye: its equidistant fit)."""
         if self.camera_model != "pinhole":
             return _equidistant_info(self.camera_nominal if nominal else self.camera, frame_id)
-        return _pinhole_info(self.K_nominal if nominal else self.K, self.width, self.height, frame_id,
-                             self.distortion)
+        lens = self.distortion_nominal if nominal and self.distortion_nominal is not None else self.distortion
+        return _pinhole_info(self.K_nominal if nominal else self.K, self.width, self.height, frame_id, lens)
 
     def frames(self) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
         for i in range(len(self)):

@@ -15,6 +15,7 @@ Pure numpy + OpenCV; no torch, no ROS.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -73,6 +74,10 @@ class WindowTracker:
     _born: dict[int, int] = field(default_factory=dict)      # track -> serial number of the keyframe it began in
     _serial: int = 0                                          # keyframes added since the start
     lost_all: int = 0               # keyframes where no track survived from the previous one (window restarted)
+    # Raw tracking pixels (N, 2) -> pinhole pixels, for a lens: the epipolar test needs straight-line geometry.
+    # Why: on raw frames through k1 -0.28 the F-matrix RANSAC kept only tracks whose distortion happened to fit a
+    # pinhole pair, and the window's focal came out +3 % from the truth (measured, synthetic turns, 640x192).
+    undistort: Callable[[np.ndarray], np.ndarray] | None = None
 
     def reset(self) -> None:
         self.frames.clear()
@@ -130,7 +135,9 @@ class WindowTracker:
             return np.zeros(0, np.int64), np.zeros((0, 2), np.float32)
         moved = np.linalg.norm(b - a, axis=1)
         if np.median(moved) > 0.5:          # a pair with no motion has no epipolar geometry to test against
-            F, inl = cv2.findFundamentalMat(a, b, cv2.FM_RANSAC, cfg.ransac_px, 0.999, 2000)
+            ua, ub = (a, b) if self.undistort is None else (self.undistort(a), self.undistort(b))
+            F, inl = cv2.findFundamentalMat(np.float32(ua), np.float32(ub), cv2.FM_RANSAC, cfg.ransac_px, 0.999,
+                                            2000)
             if F is not None and inl is not None and F.shape == (3, 3):
                 bad = inl.reshape(-1) == 0
                 self.rejected.update(int(i) for i in ids[bad])

@@ -27,7 +27,7 @@ from gtsam.symbol_shorthand import K as KEY_K, L, X
 
 from selfcal_ros.core.calib.tracks import FrameTracks, WindowTracker
 from selfcal_ros.core.camera import PinholeCamera
-from selfcal_ros.core.distortion import LensDistortion
+from selfcal_ros.core.distortion import LENS_PARAMS, LensDistortion
 
 DepthAt = Callable[[int, np.ndarray], np.ndarray]   # (keyframe, (N, 2) tracking pixels) -> (N,) depth, NaN unknown
 PARAMS = ("fx", "fy", "cx", "cy")
@@ -67,6 +67,8 @@ class WindowResult:
     variance_factor: float
     ok: bool = True
     reason: str = ""
+    lens: LensDistortion | None = None       # the lens the solve ended at (refined k1, k2, or the held D)
+    lens_cov: np.ndarray | None = None       # (2, 2) covariance of the refined (k1, k2), variance factor applied
 
 
 def _optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, iterations: int,
@@ -92,10 +94,12 @@ def _optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, iteration
 @dataclass(frozen=True)
 class CalKind:
     """The calibration variable of the window: GTSAM's Cal3_S2 for an undistorted image, Cal3DS2 (fx, fy, s, u0,
-    v0, k1, k2, p1, p2: OpenCV's plumb_bob without k3) with its D held by a prior for a raw image through a lens.
-    The tracks stay raw pixels and the lens is inside every projection, so K and D are solved as one camera (an
-    undistortion at a guessed K converged at ~5 % a round from 15 % off, measured on synthetic turns)."""
+    v0, k1, k2, p1, p2: OpenCV's plumb_bob without k3) for a raw image through a lens, with its D held by a prior,
+    or with k1 and k2 free (`refine`). The tracks stay raw pixels and the lens is inside every projection, so K and
+    D are solved as one camera (an undistortion at a guessed K converged at ~5 % a round from 15 % off, measured on
+    synthetic turns)."""
     lens: LensDistortion | None = None
+    refine: bool = False
 
     @staticmethod
     def supports(lens: LensDistortion | None) -> bool:
@@ -104,6 +108,11 @@ class CalKind:
     @property
     def dim(self) -> int:
         return 5 if self.lens is None else 9
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """The estimated parameters in the tangent order after (fx, fy, s, u0, v0)."""
+        return LENS_PARAMS if self.refine and self.lens is not None else ()
 
     def make(self, cam: PinholeCamera):
         if self.lens is None:
@@ -114,6 +123,12 @@ class CalKind:
     def at(self, values: gtsam.Values):
         return values.atCal3_S2(KEY_K(0)) if self.lens is None else values.atCal3DS2(KEY_K(0))
 
+    def with_cal(self, cal) -> CalKind:
+        """The lens a solve ended at (k1, k2 from the Cal3DS2 when refined; otherwise this kind unchanged)."""
+        if not self.names:
+            return self
+        return CalKind(self.lens.with_radial(cal.k1(), cal.k2()), True)
+
     def sfm_factor(self, *a):
         return (gtsam.GeneralSFMFactor2Cal3_S2 if self.lens is None else gtsam.GeneralSFMFactor2Cal3DS2)(*a)
 
@@ -121,9 +136,12 @@ class CalKind:
         return (gtsam.GenericProjectionFactorCal3_S2 if self.lens is None else
                 gtsam.GenericProjectionFactorCal3DS2)(*a)
 
-    def prior(self, cal, sigmas5: np.ndarray):
-        """A prior on the calibration: these sigmas on (fx, fy, s, u0, v0), the lens' D held."""
+    def prior(self, cal, sigmas5: np.ndarray, radial: float | None = None):
+        """A prior on the calibration: these sigmas on (fx, fy, s, u0, v0); on D 1e-6 (held), except k1, k2 at
+        `radial` when refined (default 1: a unit prior that only keeps the system definite)."""
         sig = np.r_[sigmas5, np.full(self.dim - 5, 1e-6)]
+        if self.names:
+            sig[5:7] = 1.0 if radial is None else radial
         return (gtsam.PriorFactorCal3_S2 if self.lens is None else gtsam.PriorFactorCal3DS2)(
             KEY_K(0), cal, gtsam.noiseModel.Diagonal.Sigmas(sig))
 
@@ -383,8 +401,9 @@ class WindowBundle:
 
     # -- the round's solve ---------------------------------------------------------------------------------
     def _graph(self, obs: dict[int, list[tuple[int, np.ndarray]]], frames_kf: list[int], K_free: bool,
-               anchor: int, cal) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, int]:
+               anchor: int, cal, kind: CalKind | None = None) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, int]:
         cfg = self.config
+        kind = kind or self.kind
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         robust = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(1.345),
@@ -395,11 +414,9 @@ class WindowBundle:
             for fi, p in lst:
                 kf = frames_kf[fi]
                 if K_free:
-                    graph.add(self.kind.sfm_factor(gtsam.Point2(*map(float, p)), robust, X(kf), L(tid),
-                                                   KEY_K(0)))
+                    graph.add(kind.sfm_factor(gtsam.Point2(*map(float, p)), robust, X(kf), L(tid), KEY_K(0)))
                 else:
-                    graph.add(self.kind.projection_factor(gtsam.Point2(*map(float, p)), robust, X(kf), L(tid),
-                                                          cal))
+                    graph.add(kind.projection_factor(gtsam.Point2(*map(float, p)), robust, X(kf), L(tid), cal))
                 used_kf.add(kf)
                 n_obs += 1
             values.insert(L(tid), gtsam.Point3(*self.points[tid]))
@@ -425,9 +442,9 @@ class WindowBundle:
                 graph.add(_distance_factor(far, origin, length, 1e-2 * length))
         if K_free:
             values.insert(KEY_K(0), cal)
-            graph.add(self.kind.prior(cal, np.array([1e4, 1e4, 1e-3, 1e4, 1e4])))
+            graph.add(kind.prior(cal, np.array([1e4, 1e4, 1e-3, 1e4, 1e4])))
             if cfg.aspect_tie:
-                graph.add(_aspect_factor(cal.fx() / cal.fy(), 1e-3, self.kind))
+                graph.add(_aspect_factor(cal.fx() / cal.fy(), 1e-3, kind))
         return graph, values, n_obs
 
     def solve(self, tracker: WindowTracker, depth_at: DepthAt, train_kf: set[int], free: tuple[str, ...] = PARAMS
@@ -450,7 +467,7 @@ class WindowBundle:
         if held:
             sig = np.full(5, 1e6)
             sig[held] = 1e-6
-            graph.add(self.kind.prior(cal0, sig))
+            graph.add(self.kind.prior(cal0, sig, radial=1e6))
         try:
             result = _optimize(graph, values, cfg.iterations, self.pause)
             result = self._k_steps(graph, result)
@@ -460,21 +477,23 @@ class WindowBundle:
         if not all(math.isfinite(v) for v in cal.vector()) or cal.fx() <= 0 or cal.fy() <= 0:
             return self._failed("bundle adjustment diverged (non-finite or negative focal length)")
         # Adopt the solution; reject the tracks that still do not fit (movers along their epipolar lines).
+        self.kind = self.kind.with_cal(cal)
         for kf in train_order:
             if result.exists(X(kf)):
                 self.poses[kf] = result.atPose3(X(kf)).matrix()
         rejected, sq, n = self._adopt_points(result, obs, frames_kf, cal)
         tracker.rejected.update(rejected)
         camera = _camera(cal, w, h)
-        n_par = 6 * len(train_order) + 3 * len(obs) + (2 if cfg.aspect_tie else 3)
+        n_par = 6 * len(train_order) + 3 * len(obs) + (2 if cfg.aspect_tie else 3) + len(self.kind.names)
         dof = max(2 * n - n_par, 1)
         var = float(2.0 * graph.error(result) / dof)
         if self.pause is not None:
             self.pause()
-        sigma = self._sigma(graph, result, var)
+        sigma, lens_cov = self._sigma(graph, result, var)
         rng, rate = rotation_stats([self.poses[k] for k in train_order])
         self.camera = camera
-        return WindowResult(camera, sigma, rng, rate, len(train_order), len(obs), n, math.sqrt(sq / max(n, 1)), var)
+        return WindowResult(camera, sigma, rng, rate, len(train_order), len(obs), n, math.sqrt(sq / max(n, 1)), var,
+                            lens=self.kind.lens, lens_cov=lens_cov)
 
     def _k_steps(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> gtsam.Values:
         """Move K along its Gauss-Newton step, re-fitting the structure at each K (variable projection on K).
@@ -506,14 +525,14 @@ class WindowBundle:
             lin = None              # the next step linearises at the values this one moves to
             if not np.all(np.isfinite(dk)) or float(np.abs(dk).max()) < 0.05:
                 break
-            free = sig > 1e-4              # skew and held parameters are pinned by priors
+            free = sig > 1e-5              # skew and held parameters are pinned by priors (1e-6)
             dk = dk * min(1.0, float(np.min(3.0 * sig[free] / np.maximum(np.abs(dk[free]), 1e-12))))
             cal = self.kind.at(values)
             for t in (1.0, 0.5, 0.25):
                 k_new = cal.retract(t * dk)
                 pinned = gtsam.NonlinearFactorGraph()
                 pinned.push_back(graph)
-                pinned.add(self.kind.prior(k_new, np.full(5, 1e-6)))
+                pinned.add(self.kind.prior(k_new, np.full(5, 1e-6), radial=1e-6))
                 start = gtsam.Values(values)
                 start.update(KEY_K(0), k_new)
                 trial = _optimize(pinned, start, cfg.k_inner_iterations, self.pause)
@@ -553,18 +572,21 @@ class WindowBundle:
         keep = np.array([t not in bad for t in owner_a.tolist()], bool)
         return bad, float(np.sum(r[keep] ** 2)), int(keep.sum())
 
-    def _sigma(self, graph: gtsam.NonlinearFactorGraph, result: gtsam.Values, var: float) -> dict[str, float]:
-        """1-sigma of fx, fy, cx, cy (tracking px) from the marginal covariance x the variance factor; inf when the
-        marginal cannot be computed (an indeterminate window)."""
+    def _sigma(self, graph: gtsam.NonlinearFactorGraph, result: gtsam.Values, var: float
+               ) -> tuple[dict[str, float], np.ndarray | None]:
+        """1-sigma of fx, fy, cx, cy (tracking px) from the marginal covariance x the variance factor, and the
+        (2, 2) covariance of a refined k1, k2 (else None); inf when the marginal cannot be computed (an
+        indeterminate window)."""
         # QR elimination down to K: Marginals' Cholesky declares ill-conditioned (not singular) windows
         # indeterminate (measured: a 5012-dim window with smallest Hessian eigenvalue 0.016 failed).
         try:
             info, _ = graph.linearize(result).marginal([KEY_K(0)], gtsam.EliminateQR).hessian()
             cov = np.linalg.inv(info) * max(var, 1e-12)
         except (RuntimeError, np.linalg.LinAlgError):    # singular: e.g. a window with no usable geometry
-            return {n: math.inf for n in PARAMS}
+            return {n: math.inf for n in PARAMS}, (np.full((2, 2), np.inf) if self.kind.names else None)
         d = np.sqrt(np.maximum(np.diag(cov), 0.0))
-        return {"fx": float(d[0]), "fy": float(d[1]), "cx": float(d[3]), "cy": float(d[4])}
+        return ({"fx": float(d[0]), "fy": float(d[1]), "cx": float(d[3]), "cy": float(d[4])},
+                cov[5:7, 5:7].copy() if self.kind.names else None)
 
     def _failed(self, reason: str) -> WindowResult:
         z = {"pitch": 0.0, "yaw": 0.0, "roll": 0.0}
@@ -572,16 +594,17 @@ class WindowBundle:
                             math.nan, ok=False, reason=reason)
 
     # -- the gate's geometric A/B --------------------------------------------------------------------------
-    def held_out_cost(self, tracker: WindowTracker, camera: PinholeCamera, held_kf: set[int], train_kf: set[int]
-                      ) -> float:
+    def held_out_cost(self, tracker: WindowTracker, camera: PinholeCamera, held_kf: set[int], train_kf: set[int],
+                      lens: LensDistortion | None = None) -> float:
         """Cross-validated reprojection cost of K = `camera` (tracking size): the training keyframes' poses and
         landmarks are re-fitted with K fixed there (ab_iterations LM iterations, warm-started), then each held-out
         keyframe gets its pose by PnP at that K on those landmarks, and its observations of them are scored with
         the Huber cost (huber_px) per observation. The held-out keyframes never shape the structure they are
         scored against; a re-fit of their own landmarks (two views, free points) could absorb a wrong K almost
         entirely (measured: a 1 % against a 15 % wrong focal scored within 0.01 %). NaN when there is nothing to
-        compare on."""
+        compare on. lens: the camera's D (refine_distortion), else the window's."""
         cfg = self.config
+        kind = CalKind(lens) if lens is not None else CalKind(self.kind.lens)
         frames_kf = [f.kf for f in tracker.frames]
         obs = self._in_front(tracker.observations(train_kf, cfg.min_obs), frames_kf)
         train_order = [k for k in frames_kf if k in train_kf and k in self.poses]
@@ -590,7 +613,7 @@ class WindowBundle:
             return math.nan
         saved_poses, saved_points = dict(self.poses), dict(self.points)
         try:
-            graph, values, _ = self._graph(obs, frames_kf, False, train_order[0], self.kind.make(camera))
+            graph, values, _ = self._graph(obs, frames_kf, False, train_order[0], kind.make(camera), kind)
             result = _optimize(graph, values, cfg.ab_iterations, self.pause)
             pts = {tid: np.asarray(result.atPoint3(L(tid))) for tid in obs}
         except RuntimeError:
@@ -605,16 +628,16 @@ class WindowBundle:
                 continue
             obj = np.array([pts[int(f.ids[j])] for j in sel], np.float64)
             img = f.pts[sel].astype(np.float64)
-            ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, self.kind.cv_d, iterationsCount=100,
+            ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, kind.cv_d, iterationsCount=100,
                                                      reprojectionError=4.0, confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
             if not ok or inl is None or len(inl) < 12:
                 continue
             inl = inl.reshape(-1)
-            ok, rvec, tvec = cv2.solvePnP(obj[inl], img[inl], K, self.kind.cv_d, rvec, tvec, True,
+            ok, rvec, tvec = cv2.solvePnP(obj[inl], img[inl], K, kind.cv_d, rvec, tvec, True,
                                           cv2.SOLVEPNP_ITERATIVE)
             pc = (cv2.Rodrigues(rvec)[0] @ obj.T + tvec.reshape(3, 1)).T
             front = pc[:, 2] > 1e-6
-            r = np.linalg.norm(self.kind.project(pc[front], K) - img[front], axis=1)
+            r = np.linalg.norm(kind.project(pc[front], K) - img[front], axis=1)
             behind = int((~front).sum())          # scored as an outlier residual
             total += float(np.where(r <= h, 0.5 * r * r, h * (r - 0.5 * h)).sum())
             total += behind * h * (cfg.outlier_px - 0.5 * h)

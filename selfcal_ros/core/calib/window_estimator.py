@@ -22,7 +22,7 @@ import torch
 from selfcal_ros.core.calib.tracks import TrackerConfig, WindowTracker
 from selfcal_ros.core.calib.window_ba import PARAMS, CalKind, WindowBundle, WindowConfig, WindowResult
 from selfcal_ros.core.camera import PinholeCamera
-from selfcal_ros.core.distortion import LensDistortion
+from selfcal_ros.core.distortion import LENS_PARAMS, NO_LENS, DistortedPinhole, LensDistortion
 from selfcal_ros.core.keyframes import Keyframe
 
 DepthBatch = Callable[[torch.Tensor], torch.Tensor]   # (B, 3, h, w) [0, 1] -> (B, 1, h, w) z-depth
@@ -60,6 +60,11 @@ class WindowEstimator:
     pause: Callable[[], None] | None = None    # handed to the bundle: called between solver iterations
     # The lens of the raw frames (the nominal's D), held while K is learned: see CalKind. Set it with set_lens.
     distortion: LensDistortion | None = None
+    # Also estimate k1, k2 (the rest of D held): candidates are then DistortedPinhole, and a start's own lens (a
+    # DistortedPinhole start) is where the solve begins.
+    refine_distortion: bool = False
+    max_sigma_lens_px: float = 2.0       # 1-sigma of k1, k2 as image px of displacement at the image rim
+    sigma_inflation_lens: float = 1.5
     tracker: WindowTracker = field(init=False)
     bundle: WindowBundle | None = field(init=False, default=None)
     _pending: list[Keyframe] = field(init=False, default_factory=list)
@@ -84,6 +89,19 @@ class WindowEstimator:
         if lens != self.distortion:
             self.distortion = lens
             self.bundle = None
+
+    def _kind(self, start: PinholeCamera) -> CalKind:
+        """The calibration variable a solve from `start` uses: its lens when refined, else the held one."""
+        if not self.refine_distortion:
+            return CalKind(self.distortion)
+        return CalKind(start.lens if isinstance(start, DistortedPinhole) else self.distortion or NO_LENS, True)
+
+    def restart_from(self, camera: PinholeCamera) -> None:
+        """The next solve starts K (and a refined lens) from `camera`; tracks, poses and points are kept."""
+        if self.bundle is not None:
+            b = self.bundle.camera
+            self.bundle.camera = camera.pinhole.scaled(b.width, b.height)
+            self.bundle.kind = self._kind(camera)
 
     def push(self, kf: Keyframe) -> None:
         """A new keyframe (needs kf.grey at the tracking size); tracked at the next round, on the worker."""
@@ -134,9 +152,11 @@ class WindowEstimator:
             self._track_size = self._pending[-1].grey.shape[:2]
         grey_h, grey_w = self._track_size
         if self.bundle is None or (self.bundle.camera.width, self.bundle.camera.height) != (grey_w, grey_h):
-            self.bundle = WindowBundle(start.scaled(grey_w, grey_h), self.config, pause=self.pause,
-                                       kind=CalKind(self.distortion))
+            self.bundle = WindowBundle(start.pinhole.scaled(grey_w, grey_h), self.config, pause=self.pause,
+                                       kind=self._kind(start))
         lost = self.tracker.lost_all
+        lens, K = self.bundle.kind.lens, self.bundle.camera.K     # the pair test sees undistorted tracks
+        self.tracker.undistort = None if lens is None else (lambda p: lens.undistort(p, K))
         new = self._ingest(depth_fn)
         train = {f.kf for f in self.tracker.frames if not self.is_held(f.kf)}
         res = self.bundle.solve(self.tracker, self._depth_at, train, free)
@@ -144,7 +164,7 @@ class WindowEstimator:
         self.keyframe_ms.append(ms)
         del self.keyframe_ms[:-1000]
         if not res.ok:
-            self.bundle.camera = start.scaled(grey_w, grey_h)    # a failed solve is no warm start
+            self.restart_from(start)                             # a failed solve is no warm start
             if self.tracker.lost_all > lost:
                 first = self.tracker.frames[0].kf
                 return f"every track was lost, the window restarted at keyframe {first}; {res.reason}"
@@ -154,10 +174,15 @@ class WindowEstimator:
     def _evidence(self, res: WindowResult, start: PinholeCamera, ms: float) -> Evidence:
         W, H = start.width, start.height
         cand = res.camera.scaled(W, H)
+        if self.refine_distortion:
+            cand = DistortedPinhole.of(cand, res.lens)
         sx, sy = W / res.camera.width, H / res.camera.height
         kf, k = self.sigma_inflation_focal, self.sigma_inflation
         sigma = {"fx": kf * res.sigma["fx"] * sx, "fy": kf * res.sigma["fy"] * sy, "cx": k * res.sigma["cx"] * sx,
                  "cy": k * res.sigma["cy"] * sy}
+        if self.refine_distortion:       # k1, k2 together: the rim displacement their covariance allows
+            lens_px = self.sigma_inflation_lens * cand.radial_sigma_px(res.lens_cov)
+            sigma.update({n: lens_px for n in LENS_PARAMS})
         yaw, pitch = res.rotation_range_deg["yaw"], res.rotation_range_deg["pitch"]
         # Yaw observes fx and cx, pitch fy and cy; one tied focal is observed by either. cy from yaw alone comes
         # only through second-order terms, and measured on synthetic turns (1.4 deg of pitch) it ran 5-18 px off
@@ -172,20 +197,27 @@ class WindowEstimator:
         need = {"fx": (max(yaw, pitch) if self.aspect_tie else yaw), "fy": (max(yaw, pitch) if self.aspect_tie
                 else pitch), "cx": yaw if pitch < cross else max(yaw, pitch),
                 "cy": pitch if yaw < cross else max(yaw, pitch)}
+        # k1, k2: like the focal they trade with (a radial change is nearly a focal change near the centre)
+        need.update({n: max(yaw, pitch) for n in LENS_PARAMS if n in sigma})
         observed, why = {}, {}
-        for n in PARAMS:
+        for n in sigma:
             rel = sigma[n] / (cand.fx if n == "fx" else cand.fy) if n in ("fx", "fy") else None
+            max_px = self.max_sigma_lens_px if n in LENS_PARAMS else self.max_sigma_px
             if need[n] < self.min_rotation_deg:
                 observed[n], why[n] = False, f"{need[n]:.1f} deg of rotation < {self.min_rotation_deg:g}"
             elif rel is not None and not rel <= self.max_sigma_focal:
                 observed[n], why[n] = False, f"1-sigma {100 * rel:.2f} % > {100 * self.max_sigma_focal:.2f} %"
-            elif rel is None and not sigma[n] <= self.max_sigma_px:
-                observed[n], why[n] = False, f"1-sigma {sigma[n]:.2f} px > {self.max_sigma_px:g} px"
+            elif rel is None and not sigma[n] <= max_px:
+                observed[n], why[n] = False, f"1-sigma {sigma[n]:.2f} px > {max_px:g} px"
             else:
                 observed[n] = True
         if self.aspect_tie:                     # one focal: fx and fy move together or not at all
             both = observed["fx"] and observed["fy"]
             observed["fx"] = observed["fy"] = both
+        if self.refine_distortion:    # the focal and the radial terms trade: they move together or not at all
+            group = ("fx", "fy", *LENS_PARAMS)
+            joint = all(observed[n] for n in group)
+            observed.update({n: joint for n in group})
         exc = {"yaw": yaw, "pitch": pitch, "yaw_rate": res.rotation_rate_deg["yaw"],
                "pitch_rate": res.rotation_rate_deg["pitch"]}
         return Evidence(res, cand, sigma, observed, why, exc, ms)
@@ -197,4 +229,5 @@ class WindowEstimator:
         w, h = self.bundle.camera.width, self.bundle.camera.height
         held = {f.kf for f in self.tracker.frames if self.is_held(f.kf)}
         train = {f.kf for f in self.tracker.frames} - held
-        return self.bundle.held_out_cost(self.tracker, camera.scaled(w, h), held, train)
+        lens = camera.lens if isinstance(camera, DistortedPinhole) else None
+        return self.bundle.held_out_cost(self.tracker, camera.pinhole.scaled(w, h), held, train, lens)
