@@ -120,6 +120,30 @@ def test_restart_resumes_saved_k_and_set_camera_info_replaces_reference(ros_env,
         listener.stop()
 
 
+def test_refine_distortion_resumes_the_learned_D_and_a_nominal_D_does_not_replace_it(ros_env, tmp_path,
+                                                                                      tiny_model):
+    """With refine_distortion the D is learned: the saved file's D is resumed and published with its K, the
+    nominal camera_info's other D (0.01, -0.02) only becomes the reference the bounds refer to, and ~/save writes
+    the learned D back."""
+    calib = tmp_path / "cal.yaml"
+    learned = [-0.25, 0.06, 0.0, 0.0, 0.0]
+    PinholeCamera(640, 192, 377.5, 371.25, 311.0, 90.5).save_yaml(calib, "camera", learned, "plumb_bob")
+    listener = Listener(ros_env, tmp_path / "l.json", nominal=NOMINAL)
+    node = Node(ros_env, calib, tiny_model, "refine_distortion:=true")
+    try:
+        first = listener.wait_k(377.5)
+        assert first["d"] == pytest.approx(learned)
+        # the node publishes again once the nominal arrives: still the learned D
+        again = wait_for(lambda: [i for i in listener.infos() if abs(i["k"][0] - 377.5) < 1e-6][1:], 60,
+                         what="a second CameraInfo after the nominal")
+        assert again[0]["d"] == pytest.approx(learned)
+        assert call(ros_env, "call", "save")["success"]
+        assert yaml.safe_load(calib.read_text())["distortion_coefficients"]["data"] == pytest.approx(learned)
+    finally:
+        node.stop()
+        listener.stop()
+
+
 def test_reset_returns_to_nominal_and_save_writes_file(ros_env, tmp_path, tiny_model):
     calib = tmp_path / "cal.yaml"
     PinholeCamera(640, 192, 377.5, 371.25, 311.0, 90.5).save_yaml(calib, "camera")

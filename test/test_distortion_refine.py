@@ -1,0 +1,102 @@
+"""refine_distortion: k1, k2 estimated with K (core/distortion.DistortedPinhole, the window's Cal3DS2 with k1, k2
+free), gated by the pixels they move the image rim, published and persisted as the CameraInfo D."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.distortion import DistortedPinhole, LensDistortion
+from selfcal_ros.core.gate import ConfidenceGate, GateConfig
+from selfcal_ros.data.synthetic import generate
+
+LENS = LensDistortion("plumb_bob", (-0.28, 0.07, 0.0, 0.0, 0.0))
+CAM = PinholeCamera(640, 192, 372.0, 372.0, 319.5, 95.5)
+
+
+def test_a_lens_camera_keeps_its_D_at_every_size_and_measures_a_D_change_in_rim_pixels():
+    cam = DistortedPinhole.of(CAM, LENS)
+    big = cam.scaled(1280, 384)
+    assert isinstance(big, DistortedPinhole) and big.lens == LENS and big.pinhole == CAM.scaled(1280, 384)
+    assert cam.as_dict() == {**CAM.as_dict(), "k1": -0.28, "k2": 0.07}
+    moved = cam.with_values({"k1": -0.27, "fx": 380.0})
+    assert moved.lens.coeffs == (-0.27, 0.07, 0.0, 0.0, 0.0) and moved.fx == 380.0 and moved.cx == CAM.cx
+    assert cam.shape_distance_px(cam) == 0.0 and CAM.shape_distance_px(CAM) == 0.0
+    # A k1 change of 0.01 moves the image corner by f r (0.01 r^2) at the corner's undistorted radius r.
+    lens_only = cam.with_values({"k1": -0.27})
+    shift = cam.shape_distance_px(lens_only)
+    x = np.linalg.solve(CAM.K, np.r_[LENS.undistort(np.array([[0.0, 0.0]]), CAM.K)[0], 1.0])
+    r = math.hypot(x[0], x[1])
+    assert shift == pytest.approx(372.0 * r * 0.01 * r * r, rel=0.1)
+    assert shift == pytest.approx(lens_only.shape_distance_px(cam), rel=0.1)
+    # The rim 1-sigma of a (k1, k2) covariance is the linear version of the same displacement.
+    assert cam.radial_sigma_px(np.diag([1e-4, 0.0])) == pytest.approx(shift, rel=0.1)
+
+
+def test_the_gate_moves_k1_k2_only_beyond_their_rim_sigma_and_keeps_the_rest_of_D():
+    """k1, k2 are shape parameters for the gate: a candidate lens within its 1-sigma (in rim pixels) of the
+    published one is not taken; one well beyond it is, after the stability rounds and the A/B test."""
+    published = DistortedPinhole.of(CAM, LensDistortion("plumb_bob", (-0.196, 0.07, 1e-4, 0.0, 0.0)))
+    obs = {n: True for n in ("fx", "fy", "cx", "cy", "k1", "k2")}
+    sigma = {"fx": 1.0, "fy": 1.0, "cx": 1.0, "cy": 1.0, "k1": 2.0, "k2": 2.0}
+
+    def decide(candidate):
+        gate = ConfidenceGate(GateConfig(), published)
+        loss = lambda c: abs(c.lens.coeffs[0] + 0.28) + 0.01     # noqa: E731  (the true k1 scores best)
+        return [gate.decide(candidate, published, {"yaw": 1.0, "pitch": 0.3}, loss, observed=obs,
+                            sigma_px=sigma) for _ in range(3)][-1]
+
+    near = published.with_values({"k1": -0.1965, "fx": 380.0})
+    d = decide(near)
+    assert d.proposal.lens == published.lens and published.shape_distance_px(near) < 2.0
+    far = published.with_values({"k1": -0.28, "k2": 0.072})
+    d = decide(far)
+    assert d.accepted and "k1" in d.changed and published.shape_distance_px(far) > 20.0
+    assert d.camera.lens.coeffs == (-0.28, 0.072, 1e-4, 0.0, 0.0)        # p1 rides along, held
+
+
+def test_exact_tracks_bring_a_30_percent_wrong_k1_and_a_15_percent_wrong_focal_back_together():
+    from selfcal_ros.core.calib.tracks import FrameTracks, WindowTracker
+    from selfcal_ros.core.calib.window_ba import CalKind, WindowBundle, WindowConfig
+    from test_window import _exact_tracks
+
+    seq = generate("turns", 30, 0, 640, 192)
+    K = seq.K
+    start = PinholeCamera(640, 192, 1.15 * K[0, 0], 1.15 * K[1, 1], K[0, 2] - 6, K[1, 2] + 3)
+    raw = WindowTracker(window=64)
+    for f in _exact_tracks(seq, 0.0, np.random.default_rng(0)).frames:
+        raw.frames.append(FrameTracks(f.kf, f.stamp, f.ids, LENS.distort(f.pts, K).astype(np.float32)))
+    ba = WindowBundle(start, WindowConfig(iterations=40), kind=CalKind(LENS.with_radial(0.7 * -0.28, 0.07), True))
+    for _ in range(3):
+        r = ba.solve(raw, lambda kf, pts: np.full(len(pts), 15.0), {f.kf for f in raw.frames})
+        assert r.ok, r.reason
+    assert abs(r.camera.fx / K[0, 0] - 1) < 2e-3 and abs(r.camera.cx - K[0, 2]) < 0.5, r.camera
+    assert abs(r.lens.coeffs[0] + 0.28) < 2e-3 and abs(r.lens.coeffs[1] - 0.07) < 5e-3, r.lens
+    assert r.lens_cov.shape == (2, 2) and 0 < r.lens_cov[0, 0] < 1e-4
+
+
+def test_replay_refines_a_30_percent_wrong_k1_and_publishes_it_as_D(tmp_path):
+    """Raw frames through k1 -0.28, k2 0.07 (turns, seed 0, 60 frames, 640x192); the nominal K true, its k1 -0.196.
+    Measured: k1 +0.005, k2 -0.004 from the truth, fx -0.42 %, cx -5.1 px (accepted at a 2.6 px sigma: worse than
+    the nominal's 0; bench/results/distortion.json has seeds 0-4 and 1242x375). The report's D is the refined one."""
+    import yaml
+
+    from selfcal_ros.data.synthetic import write_bag
+    from test_window import _params, _replay
+
+    seq = generate("turns", 60, 0, 640, 192, distortion=LENS)
+    seq.distortion_nominal = LENS.with_radial(0.7 * -0.28, 0.07)
+    bag = write_bag(seq, tmp_path / "r.mcap")
+    params = _params(tmp_path)
+    doc = yaml.safe_load(params.read_text())
+    doc["recalibrator"]["ros__parameters"]["refine_distortion"] = True
+    params.write_text(yaml.safe_dump(doc))
+    r = _replay(bag, tmp_path, params)
+    e = r["error"]
+    assert abs(e["k1_abs"]) < 0.02 and r["initial_error"]["k1_abs"] == pytest.approx(0.084), e
+    assert abs(e["fx_pct"]) < 1.0 and abs(e["fy_pct"]) < 1.0, e
+    assert any(g["accepted"] and "k1" in g["reason"] for g in r["gate"])
+    assert r["distortion"]["d"][:2] == pytest.approx([r["final"]["k1"], r["final"]["k2"]])
+    assert r["distortion"]["d"][2:] == [0.0, 0.0, 0.0]
