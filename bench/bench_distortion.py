@@ -4,7 +4,8 @@ fx, fy, cx, cy, k1, k2, p1, p2 refined) and COLMAP as a pinhole, on the same dis
 
 Synthetic turns (60 frames) through a plumb_bob lens k1 -0.28, k2 0.07 (EuRoC-like), the nominal's focal 15 %
 long, its principal point the true one, its D the true one ("held") or with k1 x 0.7 ("refine"). Cases: seeds 0-4
-at 640x192 and seed 21 at 1242x375; the D-ignored run and COLMAP on seed 0 and seed 21 only. Writes
+at 640x192 and seed 21 at 1242x375; the D-ignored run and COLMAP on seed 0 and seed 21 only. Then KITTI's raw
+camera-2 lens (k3 -0.068), D held, seed 5 at 640x192 and seed 22 at 1242x375. Writes
 bench/results/distortion.json with the commit, command, date, machine and load.
 
     python bench/bench_distortion.py [--no-colmap] [--out FILE]
@@ -27,6 +28,10 @@ from colmap import KEYS, run_colmap  # noqa: E402
 from measure import cpu_model  # noqa: E402
 
 CASES = ((0, 640, 192), (1, 640, 192), (2, 640, 192), (3, 640, 192), (4, 640, 192), (21, 1242, 375))
+# KITTI's raw camera-2 lens (calib_cam_to_cam D_02, k3 != 0: Cal3DS2 holds its two-term fit, the rest is a
+# per-observation correction): D held only (refine_distortion estimates k1, k2 with k3 held)
+KITTI_D = (-0.3691481, 0.1968681, 0.001353473, 0.0005677587, -0.06770705)
+K3_CASES = ((5, 640, 192), (22, 1242, 375))
 FULL = {0, 21}               # seeds that also get the D-ignored run and COLMAP
 D = (-0.28, 0.07, 0.0, 0.0, 0.0)
 K1_SCALE = 0.7               # refine: the nominal's k1 30 % off
@@ -77,6 +82,20 @@ def main() -> int:
                         "error": c.get("error"), "wall_s": round(c.get("wall_s", float("nan")), 1),
                         "produced_calibration": c.get("produced_calibration"),
                         "lens": {k: c.get(k) for k in ("k1", "k2", "p1", "p2") if c.get(k) is not None}}
+            print(json.dumps(row), flush=True)
+            rows.append(row)
+        k3 = LensDistortion("plumb_bob", KITTI_D)
+        for seed, w, h in K3_CASES:
+            # KITTI raw's own focal-to-width ratio (959.8 / 1392): at the rectified K the image corners lie past
+            # where this lens' radial profile turns back (r_d max 0.81)
+            seq = generate("turns", 60, seed, w, h, fx=0.69 * w, fy=0.69 * w, distortion=k3)
+            seq.K_nominal = seq.K.copy()
+            seq.K_nominal[0, 0] *= 1.15
+            seq.K_nominal[1, 1] *= 1.15
+            r, wall = _replay(write_bag(seq, tmp / f"k3_{seed}.mcap", overwrite=True), tmp / f"k3_{seed}.json")
+            row = {"seed": seed, "size": [w, h], "d": list(KITTI_D), "selfcal_d_held": {
+                "error": r["error"], "accepted": sum(g["accepted"] for g in r["gate"]), "wall_s": round(wall, 1),
+                "reason": r["reason"][:120], "published_d": r["distortion"]}}
             print(json.dumps(row), flush=True)
             rows.append(row)
     commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()

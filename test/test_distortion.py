@@ -118,6 +118,34 @@ def test_exact_tracks_through_a_lens_give_back_the_true_K_only_when_the_lens_is_
     assert abs(c.fx / K[0, 0] - 1) > 0.2, c
 
 
+@pytest.mark.parametrize("info, rounds, tol", [
+    ({"distortion_model": "plumb_bob", "d": [-0.3691481, 0.1968681, 0.001353473, 0.0005677587, -0.06770705]}, 8,
+     5e-3),
+    (RATIONAL, 3, 5e-4)], ids=["kitti_k3", "rational_polynomial"])
+def test_exact_tracks_through_a_k3_or_rational_lens_give_back_the_true_K(info, rounds, tol):
+    """Lenses Cal3DS2 cannot hold: KITTI's raw camera 2 D (k3 -0.068) and an 8-coefficient rational lens. The
+    window holds their two-term stand-in and adds the remainder per observation; from fx +15 %, cx -12, cy +4 px
+    the rounds converge to the truth (measured: KITTI's lens 7.5, 4.2, 2.5, 1.5 % ... about 0.6x a round; the
+    rational lens 10x a round)."""
+    from selfcal_ros.core.calib.tracks import FrameTracks, WindowTracker
+    from selfcal_ros.core.calib.window_ba import CalKind, WindowBundle, WindowConfig, rim_radius
+    from test_window import _exact_tracks
+
+    seq = generate("turns", 30, 0, 640, 192)
+    K = seq.K
+    start = PinholeCamera(640, 192, 1.15 * K[0, 0], 1.15 * K[1, 1], K[0, 2] - 12, K[1, 2] + 4)
+    lens = LensDistortion.from_camera_info(info)
+    raw = WindowTracker(window=64)
+    for f in _exact_tracks(seq, 0.0, np.random.default_rng(0)).frames:
+        raw.frames.append(FrameTracks(f.kf, f.stamp, f.ids, lens.distort(f.pts, K).astype(np.float32)))
+    ba = WindowBundle(start, WindowConfig(iterations=40), kind=CalKind(lens, False, 1.05 * rim_radius(start, lens)))
+    for _ in range(rounds):
+        r = ba.solve(raw, lambda kf, pts: np.full(len(pts), 15.0), {f.kf for f in raw.frames})
+        assert r.ok, r.reason
+    c = r.camera
+    assert abs(c.fx / K[0, 0] - 1) < tol and abs(c.cx - K[0, 2]) < 400 * tol and abs(c.cy - K[1, 2]) < 400 * tol, c
+
+
 def test_replay_of_a_distorted_bag_with_D_held_recalibrates_K(tmp_path):
     """Raw frames through a k1 -0.28, k2 0.07 lens (turns, seed 0, 45 frames, 640x192), the nominal's focal 15 %
     off, its principal point and D the true ones. Measured: fx +1.57 % (the same with 60 frames; seed 1: +1.24 %;

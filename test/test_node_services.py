@@ -97,8 +97,8 @@ def test_restart_resumes_saved_k_and_set_camera_info_replaces_reference(ros_env,
         res = call(ros_env, "set", "1280", "384", "800.0", "790.0", "640.0", "190.0", "fov", "0.9")
         assert not res["success"] and "'fov' is not supported" in res["message"] and "\n" not in res["message"]
         res = call(ros_env, "set", "1280", "384", "800.0", "790.0", "640.0", "190.0", "plumb_bob", "-0.28", "0.07",
-                   "0", "0", "-0.01")                                  # a k3 the window's Cal3DS2 cannot hold
-        assert not res["success"] and "k3 = 0 only" in res["message"], res
+                   "0", "0", "-0.01")                   # a k3 (Cal3DS2 has none: the window adds the remainder)
+        assert res["success"], res
         # A plumb_bob reference: K and D published together, and persisted with its D.
         d = ["-0.28", "0.07", "0.0002", "-0.0001", "0.0"]
         seen = len(listener.infos())

@@ -44,15 +44,17 @@ def replay(bag: Path, tmp: Path, *extra: str) -> dict:
 
 
 def test_turns_recalibrate_a_15_percent_short_nominal(tmp_path):
-    """Seed 2, whose nominal is 15 % short (test_window.py replays seed 0, 15 % long; the other seeds are in
-    bench/results/window.json), through the default (window) estimator with the report's plot. Measured: fx
-    -0.21 %; cx and cy keep the nominal's +9.4 and +2.7 px (at 640x192 their inflated sigma is above
-    max_sigma_px, and 1.4 deg of pitch does not observe cy)."""
+    """Seed 2, whose nominal is 15 % short, through the default (window) estimator with the report's plot (the
+    other seeds, both signs, are in bench/results/window.json). Measured: fx -0.21 %; cx and cy keep the
+    nominal's +9.4 and +2.7 px (at 640x192 their inflated sigma is above max_sigma_px, and 1.4 deg of pitch does
+    not observe cy). No published K has a parameter worse than the nominal's."""
     r = replay(synth(tmp_path, "turns", 60, seed=2), tmp_path, "--params", SYNTH)
     assert abs(r["initial_error"]["fx_pct"]) == pytest.approx(15.0, abs=0.01)
     e, e0 = r["error"], r["initial_error"]
-    assert abs(e["fx_pct"]) < 2.0 and abs(e["fy_pct"]) < 2.0, r["final"]
-    for p in r["published"]:                   # no published principal point is worse than the nominal's
+    assert abs(e["fx_pct"]) < 1.0 and abs(e["fy_pct"]) < 1.0, r["final"]
+    for p in r["published"]:                   # no published parameter is worse than the nominal's
+        for n in ("fx", "fy"):
+            assert abs(p[n] / r["truth"][n] - 1) <= abs(r["initial"][n] / r["truth"][n] - 1) + 5e-4, p
         assert abs(p["cx"] - r["truth"]["cx"]) <= abs(e0["cx_px"]) + 0.05, p
         assert abs(p["cy"] - r["truth"]["cy"]) <= abs(e0["cy_px"]) + 0.05, p
     assert any(g["accepted"] for g in r["gate"])

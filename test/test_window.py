@@ -2,9 +2,10 @@
 adjustment (core/calib/window_ba.py) and its evidence for the gate (core/calib/window_estimator.py).
 
 One real case of each: exact tracks give back the true K; a patch that moves on its own is rejected by the
-epipolar check; a replay of synthetic turns improves a 15 % wrong nominal and never publishes a parameter worse
-than the nominal; straight driving and the shared real KITTI frames publish nothing worse than the nominal;
-frames without texture hold with a reason. Broad sweeps (seeds, starts, sizes) are in bench/, not here."""
+epipolar check; the solve is start-independent at 1242x375; replays with movers, noise and exposure, and over a
+corner, recalibrate a wrong nominal; the shared real KITTI and EuRoC frames publish nothing worse than the
+nominal; frames without texture hold with a reason. (Turns at 640x192 and straight driving: test_replay.py.)
+Broad sweeps (seeds, starts, sizes) are in bench/, not here."""
 from __future__ import annotations
 
 import json
@@ -126,31 +127,6 @@ def _never_worse(r: dict) -> None:
             assert abs(p[n] - truth[n]) <= abs(nominal[n] - truth[n]) + 0.05, (n, p)
 
 
-def test_replay_turns_improves_a_15_percent_wrong_nominal_and_never_publishes_worse(tmp_path):
-    """Seed 0, 60 frames, 640x192 (the bundled model's depth only sets the scale). Measured: fx -0.35 %; cx held at
-    the nominal's -9.4 px (its inflated 1-sigma, ~5 px at this size, is above max_sigma_px) and cy at +2.66 px (1.4
-    deg of pitch does not observe it), 20 s."""
-    bag = tmp_path / "t.mcap"
-    out = run_cli("synth", str(bag), "--motion", "turns", "--frames", "60", "--nominal-error", "0.15")
-    assert out.returncode == 0, out.stderr
-    r = _replay(bag, tmp_path, _params(tmp_path))
-    assert any(g["accepted"] for g in r["gate"])
-    e = r["error"]
-    assert abs(e["fx_pct"]) < 1.0, r["final"]
-    _never_worse(r)
-    assert all(g["reason"] for g in r["gate"])
-
-
-def test_replay_straight_moves_nothing(tmp_path):
-    bag = tmp_path / "s.mcap"
-    out = run_cli("synth", str(bag), "--motion", "straight", "--frames", "30", "--nominal-error", "0.15")
-    assert out.returncode == 0, out.stderr
-    r = _replay(bag, tmp_path, _params(tmp_path))
-    assert not any(g["accepted"] for g in r["gate"])
-    assert r["final"] == pytest.approx(r["initial"])
-    assert any("not observable" in g["reason"] for g in r["gate"])
-
-
 def test_replay_shared_kitti_frames_from_10_percent_never_publishes_worse(tmp_path, kitti_drive):
     """78 real frames with little rotation: the window holds (measured: its poses show 0.1-0.5 deg of rotation,
     below what observes any parameter), or what it publishes is closer to the truth in every parameter."""
@@ -187,11 +163,9 @@ def test_frames_without_trackable_texture_hold_with_a_reason():
     assert cal.published == nominal
 
 
-def test_the_solve_is_start_independent_at_kitti_size():
-    """Turns at 1242x375 (seed 3, 48 frames), four starts: 0.85, 0.9, 1.1 and 1.2 x the true focal with the
-    principal point 10-20 px off. The window solve is warm-started from each and must end at one K: fx within
-    0.3 % and cx within 1 px of each other, and fx within 1 % of the truth. (cy: 1.4 deg of pitch does not observe
-    it, so the gate keeps it; its spread is not asserted.) The depth is a constant 15 m: the solve is depth-free."""
+def _solve_from(start: tuple[float, float, float]) -> PinholeCamera:
+    """The window estimator alone over turns at 1242x375 (seed 3, 48 frames) from a start (focal scale, cx and cy
+    offsets, px) -> its last candidate. The depth is a constant 15 m: the solve is depth-free."""
     import torch
 
     from selfcal_ros.core.calib.window_estimator import WindowEstimator
@@ -199,30 +173,39 @@ def test_the_solve_is_start_independent_at_kitti_size():
 
     seq = generate("turns", 48, 3, 1242, 375)
     K = seq.K
-    truth = PinholeCamera(1242, 375, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
-    greys = [cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) for im in seq.images]
-    net = [torch.from_numpy(cv2.resize(im, (320, 96))).permute(2, 0, 1).float() / 255 for im in seq.images]
+    s, dcx, dcy = start
+    cam = PinholeCamera(1242, 375, s * K[0, 0], s * K[1, 1], K[0, 2] + dcx, K[1, 2] + dcy)
 
     def depth_fn(x: torch.Tensor) -> torch.Tensor:
         return torch.full((len(x), 1, x.shape[2], x.shape[3]), 15.0)
 
-    ends = []
-    for s, dcx, dcy in ((0.85, 20, -10), (0.9, -15, 8), (1.1, 12, 4), (1.2, -20, -5)):
-        start = PinholeCamera(1242, 375, s * K[0, 0], s * K[1, 1], K[0, 2] + dcx, K[1, 2] + dcy)
-        est = WindowEstimator()
-        ev = None
-        for i in range(len(greys)):
-            est.push(Keyframe(i, 0.1 * i, net[i], grey=greys[i]))
-            if i >= 5 and i % 3 == 2 or i == len(greys) - 1:
-                out = est.run_round(start, depth_fn)
-                ev = out if not isinstance(out, str) else ev
-        assert ev is not None
-        ends.append(ev.candidate)
+    est, ev = WindowEstimator(), None
+    for i, im in enumerate(seq.images):
+        net = torch.from_numpy(cv2.resize(im, (320, 96))).permute(2, 0, 1).float() / 255
+        est.push(Keyframe(i, 0.1 * i, net, grey=cv2.cvtColor(im, cv2.COLOR_RGB2GRAY)))
+        if i >= 5 and i % 3 == 2 or i == len(seq.images) - 1:
+            out = est.run_round(cam, depth_fn)
+            ev = out if not isinstance(out, str) else ev
+    assert ev is not None
+    return ev.candidate
+
+
+def test_the_solve_is_start_independent_at_kitti_size():
+    """Turns at 1242x375 (seed 3, 48 frames), four starts: 0.85, 0.9, 1.1 and 1.2 x the true focal with the
+    principal point 10-20 px off. The window solve is warm-started from each and must end at one K: fx within
+    0.3 % and cx within 1 px of each other, and fx within 1 % of the truth. (cy: 1.4 deg of pitch does not observe
+    it, so the gate keeps it; its spread is not asserted.) Two starts at a time, one process each (2 cores)."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    starts = ((0.85, 20, -10), (0.9, -15, 8), (1.1, 12, 4), (1.2, -20, -5))
+    with ProcessPoolExecutor(2) as pool:
+        ends = list(pool.map(_solve_from, starts))
+    truth_fx = generate("turns", 1, 3, 1242, 375).K[0, 0]
     fx = np.array([c.fx for c in ends])
     cx = np.array([c.cx for c in ends])
     assert fx.max() / fx.min() - 1 < 0.003, fx
     assert cx.max() - cx.min() < 1.0, cx
-    assert np.all(np.abs(fx / truth.fx - 1) < 0.01), fx / truth.fx - 1
+    assert np.all(np.abs(fx / truth_fx - 1) < 0.01), fx / truth_fx - 1
 
 
 def test_replay_with_movers_noise_and_exposure_at_kitti_size(tmp_path):

@@ -32,7 +32,6 @@ from selfcal_ros.core.bundle import Tracks, bundle_adjust, track_triplet
 from selfcal_ros.core.camera import CameraModel, PinholeCamera, get_camera_model
 from selfcal_ros.core.fisheye_camera import FisheyeCamera, lens_mask_from_max
 from selfcal_ros.core.fisheye_pose import pnp_pose_model, rotation_rates_model
-from selfcal_ros.core.calib.window_ba import CalKind
 from selfcal_ros.core.calib.window_estimator import WindowEstimator
 from selfcal_ros.core.distortion import NO_LENS, DistortedPinhole, LensDistortion
 from selfcal_ros.core.gate import PARAM_NAMES, ConfidenceGate, GateConfig, GateDecision, HoldReason, observability
@@ -198,12 +197,12 @@ def check_distortion(distortion: LensDistortion | None, estimator: str, refine: 
         raise UserError(f"refine_distortion needs estimator window or auto (estimator is {estimator})")
     if distortion is None:
         return
+    if refine and distortion.model != "plumb_bob":
+        raise UserError(f"refine_distortion estimates plumb_bob's k1, k2; this camera_info's D is {distortion.model} "
+                        "(held it is supported: refine_distortion false)")
     if estimator not in ("window", "auto"):
         raise UserError(f"camera_info has {distortion.model} distortion D, which only estimator window models "
                         f"(estimator is {estimator}); use estimator auto or window")
-    if not CalKind.supports(distortion):
-        raise UserError(f"camera_info D {list(distortion.coeffs)} ({distortion.model}): the window estimator "
-                        "models plumb_bob with k3 = 0 only (GTSAM Cal3DS2: k1 k2 p1 p2)")
 
 
 class OnlineCalibrator:

@@ -80,6 +80,24 @@ class LensDistortion:
         return np.stack([x[:, 0], x[:, 1], np.ones(len(x))]).reshape(3, height, width).astype(np.float32)
 
 
+    def radial(self, r2: np.ndarray) -> np.ndarray:
+        """The radial factor at squared normalised radii r2 (OpenCV: (1 + k1 r^2 + k2 r^4 + k3 r^6), over
+        (1 + k4 r^2 + k5 r^4 + k6 r^6) for rational_polynomial)."""
+        c = self.coeffs
+        num = 1 + r2 * (c[0] + r2 * (c[1] + r2 * c[4]))
+        if self.model != "rational_polynomial":
+            return num
+        return num / (1 + r2 * (c[5] + r2 * (c[6] + r2 * c[7])))
+
+    def two_term(self, r_max: float) -> LensDistortion:
+        """The plumb_bob lens with only k1, k2 (p1, p2 kept) whose radial factor is closest to this one's over
+        normalised radii up to r_max, by the pixel displacement (r x factor) in least squares: what GTSAM's
+        Cal3DS2 can hold of a k3 or rational lens."""
+        r = np.linspace(0.0, r_max, 64)[1:]
+        A = np.stack([r ** 3, r ** 5], 1)
+        k12 = np.linalg.lstsq(A, r * (self.radial(r * r) - 1.0), rcond=None)[0]
+        return LensDistortion("plumb_bob", (float(k12[0]), float(k12[1]), *self.coeffs[2:4], 0.0))
+
     def with_radial(self, k1: float, k2: float) -> LensDistortion:
         """The same lens with k1, k2 replaced (what refine_distortion estimates; the rest of D is held)."""
         return LensDistortion(self.model, (float(k1), float(k2), *self.coeffs[2:]))

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Callable
 
 import cv2
@@ -95,15 +96,35 @@ def _optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, iteration
 class CalKind:
     """The calibration variable of the window: GTSAM's Cal3_S2 for an undistorted image, Cal3DS2 (fx, fy, s, u0,
     v0, k1, k2, p1, p2: OpenCV's plumb_bob without k3) for a raw image through a lens, with its D held by a prior,
-    or with k1 and k2 free (`refine`). The tracks stay raw pixels and the lens is inside every projection, so K and
+    or with k1 and k2 free (`refine`); a k3 or a rational_polynomial lens adds a `correction` to Cal3DS2. The tracks stay raw pixels and the lens is inside every projection, so K and
     D are solved as one camera (an undistortion at a guessed K converged at ~5 % a round from 15 % off, measured on
     synthetic turns)."""
     lens: LensDistortion | None = None
     refine: bool = False
+    r_max: float = 1.2      # normalised radius of the image rim: where the stand-in of a k3 / rational lens is fitted
 
-    @staticmethod
-    def supports(lens: LensDistortion | None) -> bool:
-        return lens is None or (lens.model == "plumb_bob" and lens.coeffs[4] == 0.0)
+    @property
+    def stand_in(self) -> LensDistortion | None:
+        """The (k1, k2, p1, p2) lens Cal3DS2 holds: the lens itself, or the two-term fit of a k3 / rational one."""
+        return self.lens if self.exact else _two_term(self.lens, self.r_max)
+
+    @property
+    def exact(self) -> bool:
+        """Cal3DS2 holds the whole lens (plumb_bob without k3). Otherwise (k3, rational_polynomial) the rest of
+        the lens is a per-observation correction: see `correction`."""
+        return self.lens is None or (self.lens.model == "plumb_bob" and self.lens.coeffs[4] == 0.0)
+
+    def correction(self, pc: np.ndarray, K: np.ndarray) -> np.ndarray:
+        """(N, 3) camera-frame points -> (N, 2) px that the full lens adds to Cal3DS2's (k1, k2, p1, p2) part, at K.
+
+        Subtracted from the observations, it lets Cal3DS2 (with the two-term stand-in) represent any lens OpenCV
+        projects. It is computed at the solve's start (poses, points, K) and held during the solve; each round
+        renews it, and the rounds converge to the full model's fixed point. Why a fitted stand-in, not the lens'
+        own k1, k2: KITTI's k3 -0.068 alone moves the rim ~12 px, and a correction that large, held while K moves,
+        ran the focal away (exact tracks: +15 % -> +16.7 % in 4 rounds); the fit's remainder is ~1 px."""
+        if self.exact or len(pc) == 0:
+            return np.zeros((len(pc), 2))
+        return self.lens.project(pc, K) - self.stand_in.project(pc, K)
 
     @property
     def dim(self) -> int:
@@ -117,7 +138,7 @@ class CalKind:
     def make(self, cam: PinholeCamera):
         if self.lens is None:
             return gtsam.Cal3_S2(cam.fx, cam.fy, 0.0, cam.cx, cam.cy)
-        k1, k2, p1, p2 = self.lens.coeffs[:4]
+        k1, k2, p1, p2 = self.stand_in.coeffs[:4]
         return gtsam.Cal3DS2(cam.fx, cam.fy, 0.0, cam.cx, cam.cy, k1, k2, p1, p2)
 
     def at(self, values: gtsam.Values):
@@ -127,7 +148,9 @@ class CalKind:
         """The lens a solve ended at (k1, k2 from the Cal3DS2 when refined; otherwise this kind unchanged)."""
         if not self.names:
             return self
-        return CalKind(self.lens.with_radial(cal.k1(), cal.k2()), True)
+        # the stand-in's k1, k2 are the lens' own plus what k3 adds over the rim (linear in k3 for plumb_bob)
+        off = np.subtract(self.stand_in.coeffs[:2], self.lens.coeffs[:2])
+        return CalKind(self.lens.with_radial(cal.k1() - off[0], cal.k2() - off[1]), True, self.r_max)
 
     def sfm_factor(self, *a):
         return (gtsam.GeneralSFMFactor2Cal3_S2 if self.lens is None else gtsam.GeneralSFMFactor2Cal3DS2)(*a)
@@ -158,6 +181,21 @@ class CalKind:
     @property
     def cv_d(self) -> np.ndarray | None:
         return None if self.lens is None else self.lens.cv
+
+
+@lru_cache(maxsize=64)
+def _two_term(lens: LensDistortion, r_max: float) -> LensDistortion:
+    return lens.two_term(r_max)
+
+
+def rim_radius(camera: PinholeCamera, lens: LensDistortion | None) -> float:
+    """The largest undistorted normalised radius of the image's corners through `lens` at `camera`'s K."""
+    w, h = camera.width, camera.height
+    rim = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [-0.5, h - 0.5], [w - 0.5, h - 0.5]])
+    if lens is not None:
+        rim = lens.undistort(rim, camera.K)
+    x = np.linalg.solve(camera.K, np.c_[rim, np.ones(4)].T)
+    return float(np.hypot(x[0], x[1]).max())
 
 
 def _camera(cal, width: int, height: int) -> PinholeCamera:
@@ -410,9 +448,12 @@ class WindowBundle:
                                                 gtsam.noiseModel.Isotropic.Sigma(2, cfg.huber_px / 1.345))
         used_kf: set[int] = set()
         n_obs = 0
+        fix = self._corrections(obs, frames_kf, kind, np.array([[cal.fx(), 0, cal.px()], [0, cal.fy(), cal.py()],
+                                                                [0, 0, 1.0]]))
         for tid, lst in obs.items():
             for fi, p in lst:
                 kf = frames_kf[fi]
+                p = p - fix[n_obs] if fix is not None else p
                 if K_free:
                     graph.add(kind.sfm_factor(gtsam.Point2(*map(float, p)), robust, X(kf), L(tid), KEY_K(0)))
                 else:
@@ -447,11 +488,22 @@ class WindowBundle:
                 graph.add(_aspect_factor(cal.fx() / cal.fy(), 1e-3, kind))
         return graph, values, n_obs
 
-    def solve(self, tracker: WindowTracker, depth_at: DepthAt, train_kf: set[int], free: tuple[str, ...] = PARAMS
+    def _corrections(self, obs: dict[int, list[tuple[int, np.ndarray]]], frames_kf: list[int], kind: CalKind,
+                     K: np.ndarray) -> np.ndarray | None:
+        """(M, 2) CalKind.correction of every observation in `obs` order at the current poses and points, or None
+        when Cal3DS2 is the whole lens."""
+        if kind.exact:
+            return None
+        pcs = [self.poses[frames_kf[fi]][:3, :3].T @ (self.points[tid] - self.poses[frames_kf[fi]][:3, 3])
+               for tid, lst in obs.items() for fi, _ in lst]
+        return kind.correction(np.array(pcs).reshape(-1, 3), K)
+
+    def solve(self, tracker: WindowTracker, depth_at: DepthAt, train_kf: set[int], free: tuple[str, ...] | None = None
               ) -> WindowResult:
         """One round over the training keyframes of the window; K starts at self.camera (tracking size). Parameters
-        not in `free` are held at their current values."""
+        not in `free` (default: all, fx fy cx cy and a refined lens' k1 k2) are held at their current values."""
         cfg = self.config
+        free = (*PARAMS, *self.kind.names) if free is None else free
         w, h = self.camera.width, self.camera.height
         self._place(tracker, depth_at)
         frames_kf = [f.kf for f in tracker.frames]
@@ -464,13 +516,17 @@ class WindowBundle:
         cal0 = self.kind.make(self.camera)
         graph, values, n_obs = self._graph(obs, frames_kf, True, train_order[0], cal0)
         held = [i for i, n in enumerate(("fx", "fy", "", "cx", "cy")) if n and n not in free]
-        if held:
+        lens_held = bool(self.kind.names) and not set(self.kind.names) <= set(free)
+        solve_graph = graph        # the sigmas come from `graph`: what each parameter's marginal would be if free
+        if held or lens_held:
             sig = np.full(5, 1e6)
             sig[held] = 1e-6
-            graph.add(self.kind.prior(cal0, sig, radial=1e6))
+            solve_graph = gtsam.NonlinearFactorGraph()
+            solve_graph.push_back(graph)
+            solve_graph.add(self.kind.prior(cal0, sig, radial=1e-6 if lens_held else 1e6))
         try:
-            result = _optimize(graph, values, cfg.iterations, self.pause)
-            result = self._k_steps(graph, result)
+            result = _optimize(solve_graph, values, cfg.iterations, self.pause)
+            result = self._k_steps(solve_graph, result)
         except RuntimeError as e:    # an indeterminate system (degenerate window): hold
             return self._failed(f"bundle adjustment failed: {str(e).splitlines()[0][:120]}")
         cal = self.kind.at(result)
@@ -604,7 +660,7 @@ class WindowBundle:
         entirely (measured: a 1 % against a 15 % wrong focal scored within 0.01 %). NaN when there is nothing to
         compare on. lens: the camera's D (refine_distortion), else the window's."""
         cfg = self.config
-        kind = CalKind(lens) if lens is not None else CalKind(self.kind.lens)
+        kind = CalKind(lens if lens is not None else self.kind.lens, False, self.kind.r_max)
         frames_kf = [f.kf for f in tracker.frames]
         obs = self._in_front(tracker.observations(train_kf, cfg.min_obs), frames_kf)
         train_order = [k for k in frames_kf if k in train_kf and k in self.poses]

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from selfcal_ros.core.calib.tracks import TrackerConfig, WindowTracker
-from selfcal_ros.core.calib.window_ba import PARAMS, CalKind, WindowBundle, WindowConfig, WindowResult
+from selfcal_ros.core.calib.window_ba import PARAMS, CalKind, WindowBundle, WindowConfig, WindowResult, rim_radius
 from selfcal_ros.core.camera import PinholeCamera
 from selfcal_ros.core.distortion import LENS_PARAMS, NO_LENS, DistortedPinhole, LensDistortion
 from selfcal_ros.core.keyframes import Keyframe
@@ -56,6 +56,14 @@ class WindowEstimator:
     # the gate's "min_change_sigmas" means what it says.
     sigma_inflation_focal: float = 1.5
     sigma_inflation: float = 3.0         # cx, cy
+    # A parameter is solved for only once the window's rotation observes it (the `need` of _evidence, as of the
+    # previous round: min_rotation_deg about its axis); until then it stays at the start's (published) value, in
+    # the solve too, not only at the gate. Why: early windows (3-4 deg of yaw) let the principal point and the
+    # focal wander along a flat valley, and later rounds warm-started from there (measured: D-held distorted turns,
+    # seed 2, 640x192: cx -41 px in round 1, fx still +7.5 % after 33 rounds; held until excited: fx +1.15 %,
+    # cx -2.0 px). A hold by the marginal sigma instead (free within 2-4x the gate's limit) cost the start-
+    # independence at 1242x375 (fx spread 0.36 %, cx 2.5 px over four starts).
+    hold_unexcited: bool = True
     config: WindowConfig = field(default_factory=WindowConfig)
     pause: Callable[[], None] | None = None    # handed to the bundle: called between solver iterations
     # The lens of the raw frames (the nominal's D), held while K is learned: see CalKind. Set it with set_lens.
@@ -71,6 +79,7 @@ class WindowEstimator:
     _depth: dict[int, np.ndarray] = field(init=False, default_factory=dict)     # kf -> (h, w) net-size depth
     keyframe_ms: list[float] = field(init=False, default_factory=list)        # per-keyframe round cost
     _track_size: tuple[int, int] = field(init=False, default=(0, 0))          # (h, w) of the tracking images
+    _solvable: set[str] = field(init=False, default_factory=set)   # what the last round's rotation excited
 
     def __post_init__(self) -> None:
         self.tracker = WindowTracker(TrackerConfig(), self.window)
@@ -79,22 +88,23 @@ class WindowEstimator:
         """Forget tracks, poses and points (a size change, a time jump, a new reference)."""
         self.tracker.reset()
         self.bundle = None
+        self._solvable = set()
         self._pending.clear()
         self._depth.clear()
 
     def set_lens(self, lens: LensDistortion | None) -> None:
         """A new lens D: the solve restarts from the next round's start K (the tracks are kept, they are raw)."""
-        if not CalKind.supports(lens):
-            raise ValueError(f"the window models plumb_bob without k3 only, got {lens}")
         if lens != self.distortion:
             self.distortion = lens
             self.bundle = None
+            self._solvable = set()
 
     def _kind(self, start: PinholeCamera) -> CalKind:
         """The calibration variable a solve from `start` uses: its lens when refined, else the held one."""
-        if not self.refine_distortion:
-            return CalKind(self.distortion)
-        return CalKind(start.lens if isinstance(start, DistortedPinhole) else self.distortion or NO_LENS, True)
+        lens = (start.lens if isinstance(start, DistortedPinhole) else self.distortion or NO_LENS) \
+            if self.refine_distortion else self.distortion
+        r_max = 1.05 * rim_radius(start.pinhole, lens) if lens is not None else 1.0
+        return CalKind(lens, self.refine_distortion, r_max)
 
     def restart_from(self, camera: PinholeCamera) -> None:
         """The next solve starts K (and a refined lens) from `camera`; tracks, poses and points are kept."""
@@ -154,11 +164,15 @@ class WindowEstimator:
         if self.bundle is None or (self.bundle.camera.width, self.bundle.camera.height) != (grey_w, grey_h):
             self.bundle = WindowBundle(start.pinhole.scaled(grey_w, grey_h), self.config, pause=self.pause,
                                        kind=self._kind(start))
+            self._solvable = set()
         lost = self.tracker.lost_all
         lens, K = self.bundle.kind.lens, self.bundle.camera.K     # the pair test sees undistorted tracks
         self.tracker.undistort = None if lens is None else (lambda p: lens.undistort(p, K))
         new = self._ingest(depth_fn)
         train = {f.kf for f in self.tracker.frames if not self.is_held(f.kf)}
+        free = free + (LENS_PARAMS if self.refine_distortion else ())
+        if self.hold_unexcited:
+            free = self._hold_unexcited(start, free)
         res = self.bundle.solve(self.tracker, self._depth_at, train, free)
         ms = 1000.0 * (time.perf_counter() - t0) / max(new, 1)
         self.keyframe_ms.append(ms)
@@ -170,6 +184,16 @@ class WindowEstimator:
                 return f"every track was lost, the window restarted at keyframe {first}; {res.reason}"
             return res.reason
         return self._evidence(res, start, ms)
+
+    def _hold_unexcited(self, start: PinholeCamera, free: tuple[str, ...]) -> tuple[str, ...]:
+        """`free` less what the last round's rotation did not excite; those go back to the start's values."""
+        use = tuple(n for n in free if n in self._solvable)
+        back = {n: getattr(start.pinhole.scaled(self.bundle.camera.width, self.bundle.camera.height), n)
+                for n in PARAMS if n not in use}
+        self.bundle.camera = self.bundle.camera.with_values(back)
+        if self.refine_distortion and not set(LENS_PARAMS) <= set(use):
+            self.bundle.kind = self._kind(start)
+        return use
 
     def _evidence(self, res: WindowResult, start: PinholeCamera, ms: float) -> Evidence:
         W, H = start.width, start.height
@@ -199,6 +223,9 @@ class WindowEstimator:
                 "cy": pitch if yaw < cross else max(yaw, pitch)}
         # k1, k2: like the focal they trade with (a radial change is nearly a focal change near the centre)
         need.update({n: max(yaw, pitch) for n in LENS_PARAMS if n in sigma})
+        self._solvable = {n for n in sigma if need.get(n, 0.0) >= self.min_rotation_deg}
+        if self.aspect_tie and not {"fx", "fy"} <= self._solvable:
+            self._solvable -= {"fx", "fy"}
         observed, why = {}, {}
         for n in sigma:
             rel = sigma[n] / (cand.fx if n == "fx" else cand.fy) if n in ("fx", "fy") else None
