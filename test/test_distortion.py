@@ -148,11 +148,11 @@ def test_exact_tracks_through_a_k3_or_rational_lens_give_back_the_true_K(info, r
 
 def test_replay_of_a_distorted_bag_with_D_held_recalibrates_K(tmp_path):
     """Raw frames through a k1 -0.28, k2 0.07 lens (turns, seed 0, 45 frames, 640x192), the nominal's focal 15 %
-    off, its principal point and D the true ones. Measured: fx +1.57 % (the same with 60 frames; seed 1: +1.24 %;
-    1242x375 seed 21: +1.14 %, cx -5.6 px; bench/results/distortion.json), cx and cy held; the same bag with D
-    left out of the camera_info (the old behaviour) publishes nothing (the window finds K unobservable, 1-sigma
-    5 %). The issue's bar (fx 1 %) is not met yet. The report says which D goes out with the K, and an estimator
-    that would ignore the lens is refused."""
+    off, its principal point and D the true ones. Measured: fx +0.76 % (session 7, before the pair test ran on
+    undistorted tracks: +1.57 %), cx and cy held; seeds 1-4 and 1242x375 in bench/results/distortion.json (fx
+    0.5-1.15 %). The same bag with D left out of the camera_info (the old behaviour) publishes nothing (the window
+    finds K unobservable, 1-sigma 5 %). The report says which D goes out with the K, and an estimator that would
+    ignore the lens is refused."""
     from conftest import run_cli
     from selfcal_ros.data.synthetic import write_bag
     from test_window import _never_worse, _params, _replay
@@ -166,7 +166,7 @@ def test_replay_of_a_distorted_bag_with_D_held_recalibrates_K(tmp_path):
     r = _replay(bag, tmp_path, _params(tmp_path))
     e = r["error"]
     assert r["distortion"] == {"model": "plumb_bob", "d": list(lens.coeffs)}
-    assert abs(e["fx_pct"]) < 2.0 and abs(e["fy_pct"]) < 2.0, r["final"]
+    assert abs(e["fx_pct"]) < 1.0 and abs(e["fy_pct"]) < 1.0, r["final"]
     assert abs(e["cx_px"]) < 2.0 and abs(e["cy_px"]) < 2.0, r["final"]
     _never_worse(r)
     # An estimator that would ignore the lens is refused in one line, not run biased.

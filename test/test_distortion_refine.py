@@ -79,8 +79,9 @@ def test_exact_tracks_bring_a_30_percent_wrong_k1_and_a_15_percent_wrong_focal_b
 
 def test_replay_refines_a_30_percent_wrong_k1_and_publishes_it_as_D(tmp_path):
     """Raw frames through k1 -0.28, k2 0.07 (turns, seed 0, 60 frames, 640x192); the nominal K true, its k1 -0.196.
-    Measured: k1 +0.005, k2 -0.004 from the truth, fx -0.42 %, cx -5.1 px (accepted at a 2.6 px sigma: worse than
-    the nominal's 0; bench/results/distortion.json has seeds 0-4 and 1242x375). The report's D is the refined one."""
+    Measured: k1 -0.0002, k2 0.0000 from the truth, fx, cx and cy kept (within their sigma). With the focal 15 %
+    off as well, bench/results/distortion.json (seeds 0-4, 1242x375): k1 within 0.005, fx 0.9-3.3 %. The report's
+    D is the refined one."""
     import yaml
 
     from selfcal_ros.data.synthetic import write_bag

@@ -224,8 +224,8 @@ class WindowEstimator:
         # k1, k2: like the focal they trade with (a radial change is nearly a focal change near the centre)
         need.update({n: max(yaw, pitch) for n in LENS_PARAMS if n in sigma})
         self._solvable = {n for n in sigma if need.get(n, 0.0) >= self.min_rotation_deg}
-        if self.aspect_tie and not {"fx", "fy"} <= self._solvable:
-            self._solvable -= {"fx", "fy"}
+        if (self.aspect_tie or self.config.aspect_tie) and {"fx", "fy"} & self._solvable:
+            self._solvable |= {"fx", "fy"}    # the bundle ties them: one focal, excited by either axis
         observed, why = {}, {}
         for n in sigma:
             rel = sigma[n] / (cand.fx if n == "fx" else cand.fy) if n in ("fx", "fy") else None
