@@ -199,7 +199,7 @@ def check_distortion(distortion: LensDistortion | None, estimator: str, refine: 
         return
     if refine and distortion.model != "plumb_bob":
         raise UserError(f"refine_distortion estimates plumb_bob's k1, k2; this camera_info's D is {distortion.model} "
-                        "(held it is supported: refine_distortion false)")
+                        "(a rational lens can be held: set refine_distortion false)")
     if estimator not in ("window", "auto"):
         raise UserError(f"camera_info has {distortion.model} distortion D, which only estimator window models "
                         f"(estimator is {estimator}); use estimator auto or window")

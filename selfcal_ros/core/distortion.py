@@ -8,7 +8,7 @@ fixed point. Pure numpy + OpenCV (OpenCV's coefficient order is ROS's: k1 k2 p1 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import cv2
 import numpy as np

@@ -16,6 +16,8 @@ cy: they bend image offsets about the principal point); plausible within `max_de
 (absolute: they are dimensionless and of order 1); and, for stability and the minimum change, measured by what they
 do to the image: the largest pixel displacement over the valid field of view, relative to fx, so that xi and alpha
 trading against each other (Double Sphere) do not count as instability. Pinhole decisions are unchanged.
+A pinhole lens' k1, k2 (refine_distortion: a DistortedPinhole) are shape parameters in the same way, measured at
+the image rim, and with per-parameter sigmas (rim pixels) they move only that many sigmas away.
 """
 from __future__ import annotations
 

@@ -188,9 +188,8 @@ class WindowEstimator:
     def _hold_unexcited(self, start: PinholeCamera, free: tuple[str, ...]) -> tuple[str, ...]:
         """`free` less what the last round's rotation did not excite; those go back to the start's values."""
         use = tuple(n for n in free if n in self._solvable)
-        back = {n: getattr(start.pinhole.scaled(self.bundle.camera.width, self.bundle.camera.height), n)
-                for n in PARAMS if n not in use}
-        self.bundle.camera = self.bundle.camera.with_values(back)
+        at = start.pinhole.scaled(self.bundle.camera.width, self.bundle.camera.height)
+        self.bundle.camera = self.bundle.camera.with_values({n: getattr(at, n) for n in PARAMS if n not in use})
         if self.refine_distortion and not set(LENS_PARAMS) <= set(use):
             self.bundle.kind = self._kind(start)
         return use
