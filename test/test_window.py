@@ -208,31 +208,46 @@ def test_the_solve_is_start_independent_at_kitti_size():
     assert np.all(np.abs(fx / truth_fx - 1) < 0.01), fx / truth_fx - 1
 
 
-def test_replay_with_movers_noise_and_exposure_at_kitti_size(tmp_path):
+KITTI_SIZE = {   # selfcal synth arguments of the two 1242x375 replays
+    "movers": ("--motion", "turns", "--frames", "60", "--nominal-error", "0.15", "--movers", "3", "--noise", "2",
+               "--exposure", "0.2"),
+    "corner": ("--motion", "corner", "--frames", "51", "--nominal-error", "0.1")}
+
+
+@pytest.fixture(scope="module")
+def kitti_size_replays(tmp_path_factory) -> dict[str, dict]:
+    """The two 1242x375 bags synthesised and replayed side by side (each `selfcal` call is its own process, so
+    the 2 cores take both in about the time of the longer one) -> name -> replay report."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    def run(name: str) -> dict:
+        tmp = tmp_path_factory.mktemp(name)
+        bag = tmp / f"{name}.mcap"
+        out = run_cli("synth", str(bag), *KITTI_SIZE[name], "--width", "1242", "--height", "375")
+        assert out.returncode == 0, out.stderr
+        return _replay(bag, tmp, _params(tmp))
+
+    with ThreadPoolExecutor(2) as pool:
+        return dict(zip(KITTI_SIZE, pool.map(run, KITTI_SIZE)))
+
+
+def test_replay_with_movers_noise_and_exposure_at_kitti_size(kitti_size_replays):
     """Turns at 1242x375, seed 0, 15 % nominal, with 3 independently moving cars, sensor noise (2 grey levels) and a
     drifting exposure (+-20 %). Measured: fx +0.71 %, cx +1.5 px (from -18 px), cy held at the nominal's +5.2 px
     (seed 3, in bench/NOTES.md: fx +1.15 %, cx -1.9 px), 50 s."""
-    bag = tmp_path / "e.mcap"
-    out = run_cli("synth", str(bag), "--motion", "turns", "--frames", "60", "--nominal-error", "0.15", "--movers", "3",
-                  "--noise", "2", "--exposure", "0.2", "--width", "1242", "--height", "375")
-    assert out.returncode == 0, out.stderr
-    r = _replay(bag, tmp_path, _params(tmp_path))
+    r = kitti_size_replays["movers"]
     e = r["error"]
     assert abs(e["fx_pct"]) < 1.5 and abs(e["cx_px"]) < 3.0, r["final"]
     _never_worse(r)
 
 
-def test_replay_corner_at_kitti_size_recalibrates_the_focal_and_cx_and_holds_cy(tmp_path):
+def test_replay_corner_at_kitti_size_recalibrates_the_focal_and_cx_and_holds_cy(kitti_size_replays):
     """A synthetic corner like the held-back real KITTI turn: one 98 deg turn in 51 frames at 1242x375, from a
     10 % wrong nominal (fx +10 %, cx -12.2 px, cy +3.5 px). The turn observes the focal and cx; with 1-3 deg of
     pitch cy is not observed and keeps the nominal's value (the cross-axis rule is off: with movers and noise it
     made cy worse than the nominal on two of three seeds, bench/NOTES.md session 7). Measured (session 6, cy then
     free): fx -0.54 %, cx -2.59 px, 5 accepts, 55 s (bench/results/starts_corner.json has four other starts)."""
-    bag = tmp_path / "c.mcap"
-    out = run_cli("synth", str(bag), "--motion", "corner", "--frames", "51", "--nominal-error", "0.1", "--width",
-                  "1242", "--height", "375")
-    assert out.returncode == 0, out.stderr
-    r = _replay(bag, tmp_path, _params(tmp_path))
+    r = kitti_size_replays["corner"]
     e = r["error"]
     assert abs(e["fx_pct"]) < 1.0 and abs(e["cx_px"]) < 3.0, r["final"]
     assert abs(r["initial_error"]["cx_px"]) > 10.0 and r["final"]["cx"] != pytest.approx(r["initial"]["cx"])
