@@ -128,7 +128,8 @@ def test_exact_tracks_through_a_k3_or_rational_lens_give_back_the_true_K(info, r
     the rounds converge to the truth (measured: KITTI's lens 7.5, 4.2, 2.5, 1.5 % ... about 0.6x a round; the
     rational lens 10x a round)."""
     from selfcal_ros.core.calib.tracks import FrameTracks, WindowTracker
-    from selfcal_ros.core.calib.window_ba import CalKind, WindowBundle, WindowConfig, rim_radius
+    from selfcal_ros.core.calib.window_ba import CalKind, WindowBundle, WindowConfig
+    from selfcal_ros.core.distortion import rim_radius
     from test_window import _exact_tracks
 
     seq = generate("turns", 30, 0, 640, 192)

@@ -348,7 +348,7 @@ class OnlineCalibrator:
         With refine_distortion it is the nominal lens the bounds refer to; the published k1, k2 are kept.
         UserError for a lens the estimator cannot hold (check_distortion)."""
         check_distortion(distortion, self.estimator, self.config.refine_distortion)
-        with self._round_lock, self._lock:
+        with self._lock:        # not the round lock: the window applies a new lens at its next round
             self.window.set_lens(distortion)
             if self.config.refine_distortion:
                 self.nominal = DistortedPinhole.of(self.nominal.pinhole, distortion or NO_LENS)

@@ -113,6 +113,19 @@ def _rim(width: int, height: int) -> np.ndarray:
     return np.array([(a, b) for a in u for b in v if (a, b) != (u[1], v[1])], np.float64)
 
 
+def _rim_rays(camera: PinholeCamera, lens: LensDistortion | None, rim: np.ndarray) -> np.ndarray:
+    """(N, 2) raw pixels of `camera` -> (N, 2) undistorted normalised coordinates through `lens` (None: none)."""
+    und = rim if lens is None else lens.undistort(rim, camera.K)
+    return np.linalg.solve(camera.K, np.c_[und, np.ones(len(und))].T).T[:, :2]
+
+
+def rim_radius(camera: PinholeCamera, lens: LensDistortion | None) -> float:
+    """The largest undistorted normalised radius of the image's corners through `lens` at `camera`'s K."""
+    w, h = camera.width, camera.height
+    corners = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [-0.5, h - 0.5], [w - 0.5, h - 0.5]])
+    return float(np.hypot(*_rim_rays(camera, lens, corners).T).max())
+
+
 @dataclass(frozen=True)
 class DistortedPinhole(PinholeCamera):
     """A pinhole K with the lens D of its raw image, where k1 and k2 are estimated (refine_distortion) and the
@@ -155,8 +168,7 @@ class DistortedPinhole(PinholeCamera):
     def radial_sigma_px(self, cov: np.ndarray) -> float:
         """1-sigma (px) of the radial displacement at the image rim for a (2, 2) covariance of (k1, k2):
         at an undistorted normalised radius r the displacement is f r (dk1 r^2 + dk2 r^4)."""
-        rim, K = _rim(self.width, self.height), self.K
-        x = np.linalg.solve(K, np.c_[self.lens.undistort(rim, K), np.ones(len(rim))].T).T[:, :2]
+        x = _rim_rays(self, self.lens, _rim(self.width, self.height))
         r2 = np.sum(x * x, 1)
         g = np.stack([r2, r2 * r2], 1)                                   # d(radial factor) / d(k1, k2)
         lever = np.hypot(self.fx * x[:, 0], self.fy * x[:, 1])          # px per unit of the radial factor
@@ -164,4 +176,4 @@ class DistortedPinhole(PinholeCamera):
         return float(np.max(lever * np.sqrt(np.maximum(var, 0.0))))
 
 
-__all__ = ["DistortedPinhole", "LENS_PARAMS", "LensDistortion", "MODELS", "NO_LENS"]
+__all__ = ["DistortedPinhole", "LENS_PARAMS", "LensDistortion", "MODELS", "NO_LENS", "rim_radius"]

@@ -96,9 +96,9 @@ def _optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, iteration
 class CalKind:
     """The calibration variable of the window: GTSAM's Cal3_S2 for an undistorted image, Cal3DS2 (fx, fy, s, u0,
     v0, k1, k2, p1, p2: OpenCV's plumb_bob without k3) for a raw image through a lens, with its D held by a prior,
-    or with k1 and k2 free (`refine`); a k3 or a rational_polynomial lens adds a `correction` to Cal3DS2. The tracks stay raw pixels and the lens is inside every projection, so K and
-    D are solved as one camera (an undistortion at a guessed K converged at ~5 % a round from 15 % off, measured on
-    synthetic turns)."""
+    or with k1 and k2 free (`refine`); a k3 or a rational_polynomial lens adds a `correction` to Cal3DS2. The
+    tracks stay raw pixels and the lens is inside every projection, so K and D are solved as one camera (an
+    undistortion at a guessed K converged at ~5 % a round from 15 % off, measured on synthetic turns)."""
     lens: LensDistortion | None = None
     refine: bool = False
     r_max: float = 1.2      # normalised radius of the image rim: where the stand-in of a k3 / rational lens is fitted
@@ -186,16 +186,6 @@ class CalKind:
 @lru_cache(maxsize=64)
 def _two_term(lens: LensDistortion, r_max: float) -> LensDistortion:
     return lens.two_term(r_max)
-
-
-def rim_radius(camera: PinholeCamera, lens: LensDistortion | None) -> float:
-    """The largest undistorted normalised radius of the image's corners through `lens` at `camera`'s K."""
-    w, h = camera.width, camera.height
-    rim = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [-0.5, h - 0.5], [w - 0.5, h - 0.5]])
-    if lens is not None:
-        rim = lens.undistort(rim, camera.K)
-    x = np.linalg.solve(camera.K, np.c_[rim, np.ones(4)].T)
-    return float(np.hypot(x[0], x[1]).max())
 
 
 def _camera(cal, width: int, height: int) -> PinholeCamera:

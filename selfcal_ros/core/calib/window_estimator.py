@@ -20,9 +20,9 @@ import numpy as np
 import torch
 
 from selfcal_ros.core.calib.tracks import TrackerConfig, WindowTracker
-from selfcal_ros.core.calib.window_ba import PARAMS, CalKind, WindowBundle, WindowConfig, WindowResult, rim_radius
+from selfcal_ros.core.calib.window_ba import PARAMS, CalKind, WindowBundle, WindowConfig, WindowResult
 from selfcal_ros.core.camera import PinholeCamera
-from selfcal_ros.core.distortion import LENS_PARAMS, NO_LENS, DistortedPinhole, LensDistortion
+from selfcal_ros.core.distortion import LENS_PARAMS, NO_LENS, DistortedPinhole, LensDistortion, rim_radius
 from selfcal_ros.core.keyframes import Keyframe
 
 DepthBatch = Callable[[torch.Tensor], torch.Tensor]   # (B, 3, h, w) [0, 1] -> (B, 1, h, w) z-depth
@@ -80,6 +80,7 @@ class WindowEstimator:
     keyframe_ms: list[float] = field(init=False, default_factory=list)        # per-keyframe round cost
     _track_size: tuple[int, int] = field(init=False, default=(0, 0))          # (h, w) of the tracking images
     _solvable: set[str] = field(init=False, default_factory=set)   # what the last round's rotation excited
+    _lens_changed: bool = field(init=False, default=False)   # set_lens since the last round: rebuild the bundle
 
     def __post_init__(self) -> None:
         self.tracker = WindowTracker(TrackerConfig(), self.window)
@@ -93,11 +94,12 @@ class WindowEstimator:
         self._depth.clear()
 
     def set_lens(self, lens: LensDistortion | None) -> None:
-        """A new lens D: the solve restarts from the next round's start K (the tracks are kept, they are raw)."""
+        """A new lens D: the next round restarts the solve from its start K (the tracks are kept, they are raw).
+        Only flagged here: a caller on another thread (the node's camera_info callback) must not wait for a round,
+        and the round in flight keeps the bundle it has."""
         if lens != self.distortion:
             self.distortion = lens
-            self.bundle = None
-            self._solvable = set()
+            self._lens_changed = True
 
     def _kind(self, start: PinholeCamera) -> CalKind:
         """The calibration variable a solve from `start` uses: its lens when refined, else the held one."""
@@ -161,6 +163,8 @@ class WindowEstimator:
         if self._pending:
             self._track_size = self._pending[-1].grey.shape[:2]
         grey_h, grey_w = self._track_size
+        if self._lens_changed:
+            self.bundle, self._lens_changed = None, False
         if self.bundle is None or (self.bundle.camera.width, self.bundle.camera.height) != (grey_w, grey_h):
             self.bundle = WindowBundle(start.pinhole.scaled(grey_w, grey_h), self.config, pause=self.pause,
                                        kind=self._kind(start))
