@@ -19,7 +19,7 @@ import cv2
 import torch
 
 from selfcal_ros.core.calib.tracks import TrackerConfig, WindowTracker
-from selfcal_ros.core.calib.window_estimator import WindowEstimator
+from selfcal_ros.core.calib.window_estimator import NoEvidence, WindowEstimator
 from selfcal_ros.core.camera import PinholeCamera
 from selfcal_ros.core.distortion import DistortedPinhole, LensDistortion
 from selfcal_ros.core.keyframes import Keyframe
@@ -88,8 +88,8 @@ def main() -> int:
         if not ((i >= 4 and i % a.every == a.every - 1) or i == len(images) - 1):
             continue
         ev = est.run_round(start, depth)
-        if isinstance(ev, str):
-            print(i, ev)
+        if isinstance(ev, NoEvidence):
+            print(i, ev.reason)
             continue
         c, r, s = ev.candidate, ev.result, ev.sigma_px
         print(f"kf {i} {ev.ms_per_keyframe:.0f}ms/kf fx {100 * (c.fx / truth.fx - 1):+.2f}% "

@@ -35,6 +35,7 @@ recalibrator:
     max_deviation: 0.3
     min_loss_gain: 0.0
     min_change: 0.001
+    min_change_sigmas: 1.0
     max_uncertainty: 0.02
     aggregate_rounds: 5
     holdout_every: 4

@@ -35,6 +35,7 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from sensor_msgs.srv import SetCameraInfo
 from std_srvs.srv import Trigger
 
+from selfcal_ros.core.gate import HoldReason
 from selfcal_ros.core.keyframes import frame_problem
 from selfcal_ros.errors import UserError
 
@@ -49,6 +50,7 @@ BACKOFF_MAX_S = 30.0
 PAUSE_FOR_IMAGES_S = 0.25      # the longest the solver waits between iterations for the image queue to drain
 LOG_REPEAT_S = 60.0          # a repeated warning is logged again at most this often, with a count
 STATIONARY_S = 10.0          # stream seconds without a keyframe before diagnostics says "no motion"
+LENS_DIAGNOSTICS = ("lens_shift_px", "lens_spread_px", "sigma_k1_px")   # refine_distortion: rim px
 
 
 def parse_failpoints(text: str) -> dict[str, int]:
@@ -128,6 +130,8 @@ class RecalibratorNode(Node):
         self.nominal_fit_rms_px: float | None = None  # fisheye: residual of the nominal's equidistant -> model fit
         self._info_cache: tuple[Any, Any] | None = None   # (camera_info key, camera): one fit per distinct nominal
         self.state, self.reason, self.confidence, self.last_loss = "waiting for camera_info", "", 0.0, float("nan")
+        self.code: HoldReason | None = None   # the last round's decision, machine-readable
+        self.lens_values: dict[str, float] = {}
         self.accepted = 0
         self.frame_id, self.last_stamp = "", None
         self.keyframe_stamp: float | None = None   # stamp of the newest keyframe (stationary detection)
@@ -571,15 +575,19 @@ class RecalibratorNode(Node):
     def _on_estimate(self, est) -> None:
         with self._lock:
             self.reason, self.confidence, self.last_loss = est.reason, est.confidence, est.loss
+            self.code = est.decision.code
             self.state = "calibrated" if self.accepted or est.accepted else "calibrating"
-            if est.reason.startswith("hold: diverged"):
+            if self.code is HoldReason.DIVERGED:
                 self.diverged += 1
+            # a refined lens' stability, px at the image rim (its shift against the published lens, its spread
+            # over the stable rounds, its 1-sigma)
+            self.lens_values = {k: v for k, v in est.excitation.items() if k in LENS_DIAGNOSTICS}
         if est.accepted:
             self.accepted += 1
             self.get_logger().info(f"round {est.round}: {est.reason}; K {_fmt(est.published)}")
             self._publish(est.published, est.stamp)
             self._persist(est.published)
-        elif est.reason.startswith("hold: diverged"):
+        elif self.code is HoldReason.DIVERGED:
             self._log_throttled("warning", f"round {est.round}: {est.reason}")
         else:
             self.get_logger().debug(f"round {est.round}: {est.reason}")
@@ -669,21 +677,21 @@ class RecalibratorNode(Node):
                   "callback_ms_max": f"{np.max(lat):.3f}",
                   "decode_ms_median": f"{np.median(dec):.3f}", "decode_ms_p99": f"{np.percentile(dec, 99):.3f}",
                   "executor_lag_ms_p99": f"{np.percentile(lag, 99):.3f}", "executor_lag_ms_max": f"{np.max(lag):.3f}"}
-        if self.published is not None:
-            values.update({k: f"{v:.3f}" for k, v in self.published.as_dict().items()})
+        if self.published is not None:    # fx .. cy in px; a fisheye's shape or a lens' k1, k2 with more digits
+            values.update({k: f"{v:.3f}" if i < 4 else f"{v:.6f}"
+                           for i, (k, v) in enumerate(self.published.as_dict().items())})
+        values.update({k: f"{v:.3f}" for k, v in self.lens_values.items()})
         values["camera_model"] = self.params["camera_model"]
         if self.params["camera_model"] != "pinhole":
-            # The native parameters above (fx .. and the shape, more digits for the shape), the published form,
-            # and how well the published form reproduces them.
-            if self.published is not None:
-                values.update({k: f"{v:.6f}" for k, v in list(self.published.as_dict().items())[4:]})
+            # The native parameters above (fx .. and the shape), the published form, and how well the published
+            # form reproduces them.
             values["distortion_model"] = "equidistant"
             values["equidistant_fit_rms_px"] = "" if self.fit_rms_px is None else f"{self.fit_rms_px:.4f}"
             values["nominal_fit_rms_px"] = "" if self.nominal_fit_rms_px is None else f"{self.nominal_fit_rms_px:.4f}"
         message = self.reason or self.state
         if faults or self.model_error:
             level, message = DiagnosticStatus.ERROR, "; ".join([*faults, self.model_error or ""]).strip("; ")
-        elif self.published is None or self.save_error or self.reason.startswith("hold: diverged"):
+        elif self.published is None or self.save_error or self.code is HoldReason.DIVERGED:
             level = DiagnosticStatus.WARN
             message = self.save_error or message
         else:

@@ -85,6 +85,8 @@ PARAMS: tuple[ParamSpec, ...] = (
               "yaw for fx, pitch for fy, any rotation for cx and cy", 0.0, 10.0),
     ParamSpec("min_change", 0.001, "Proposals closer than this (relative to fx) to the published K are held",
               0.0, 1.0),
+    ParamSpec("min_change_sigmas", 1.0, "Window estimator: a parameter moves only when the candidate is this many "
+              "(inflated) 1-sigmas away from its published value", 0.0, 100.0),
     ParamSpec("max_uncertainty", 0.02, "Window and bundle estimators: largest 1-sigma of a changed "
               "focal length (relative to fx; bundle: also "
               "cx, cy in pixels / fx) from the adjustment's normal equations", 0.0, 1.0),

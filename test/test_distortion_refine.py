@@ -11,6 +11,7 @@ from selfcal_ros.core.camera import PinholeCamera
 from selfcal_ros.core.distortion import DistortedPinhole, LensDistortion
 from selfcal_ros.core.gate import ConfidenceGate, GateConfig
 from selfcal_ros.data.synthetic import generate
+from test_node_services import tiny_model  # noqa: F401  (fixture)
 
 LENS = LensDistortion("plumb_bob", (-0.28, 0.07, 0.0, 0.0, 0.0))
 CAM = PinholeCamera(640, 192, 372.0, 372.0, 319.5, 95.5)
@@ -101,3 +102,42 @@ def test_replay_refines_a_30_percent_wrong_k1_and_publishes_it_as_D(tmp_path):
     assert any(g["accepted"] and "k1" in g["reason"] for g in r["gate"])
     assert r["distortion"]["d"][:2] == pytest.approx([r["final"]["k1"], r["final"]["k2"]])
     assert r["distortion"]["d"][2:] == [0.0, 0.0, 0.0]
+
+
+def test_the_node_diagnostics_carry_the_refined_lens_stability_in_rim_pixels(ros_ctx, tiny_model, tmp_path):
+    """A refine_distortion node's /diagnostics values: the candidate lens' shift against the published one, the
+    lens' spread over the stable rounds and its 1-sigma, each in px at the image rim, from the last round (turns
+    through k1 -0.28, nominal k1 30 % off). Without refine_distortion the keys are absent."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from ros_helper import image_msg, in_process_node, info_msg
+
+    from selfcal_ros.node import LENS_DIAGNOSTICS
+
+    seq = generate("turns", 24, 0, 320, 96, distortion=LENS)
+    K = seq.K
+    info = info_msg(320, 96, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+    info.d = [0.7 * -0.28, 0.07, 0.0, 0.0, 0.0]
+    values = {}
+    for refine in (True, False):
+        node = in_process_node(ros_ctx, {"model_path": str(tiny_model), "device": "cpu", "net_width": 64,
+                                         "net_height": 64, "calibration_file": str(tmp_path / f"{refine}.yaml"),
+                                         "queue_size": 1000, "refine_distortion": refine})
+        try:
+            node._on_info(info)
+            idle = 0
+            for i, im in enumerate(seq.images):
+                node._on_image(image_msg(im, 1.0 + 0.1 * i))
+                node.ingest_pending()
+                _, idle = node.worker_step(idle)
+            assert node.calibrator.rounds > 0 and node.callback_errors == 0 and node.frame_errors == 0
+            values[refine] = node.diagnostics_values()[2]
+        finally:
+            node.destroy_node()
+    lens = {k: float(values[True][k]) for k in LENS_DIAGNOSTICS}
+    assert all(math.isfinite(v) and v >= 0 for v in lens.values()), lens
+    assert lens["sigma_k1_px"] > 0 and lens["lens_shift_px"] > 0, lens
+    assert float(values[True]["k1"]) == pytest.approx(0.7 * -0.28)    # nothing accepted: the published k1
+    assert not set(LENS_DIAGNOSTICS) & set(values[False]) and "k1" not in values[False]

@@ -186,22 +186,36 @@ def test_nan_depth_does_not_crash_and_keeps_k():
         assert not r["accepted"] and r["finite"] and r["published"] == NOMINAL_K, r
 
 
-def test_node_reports_a_diverged_round_and_publishes_nothing(ros_ctx, tiny_model, tmp_path):  # noqa: F811
-    """The node side of the row above: a held 'diverged' estimate is WARN on /diagnostics, counted, not published."""
-    from types import SimpleNamespace
+def test_node_reports_a_diverged_round_and_publishes_nothing(ros_ctx, tiny_model, frames, tmp_path,  # noqa: F811
+                                                             monkeypatch):
+    """The node side of the row above, through the default (window) estimator: a bundle solve that ends non-finite
+    (injected at the solver's result) is rolled back by the calibrator with HoldReason.DIVERGED; the node shows WARN
+    on /diagnostics, counts it, logs it once, and publishes and saves nothing."""
+    import math
 
+    import gtsam
+
+    from selfcal_ros.core.calib import window_ba
+    from selfcal_ros.core.gate import HoldReason
+
+    monkeypatch.setattr(window_ba.CalKind, "at", lambda self, values: gtsam.Cal3_S2(math.nan, math.nan, 0.0, 0.0, 0.0))
     node = in_process_node(ros_ctx, {**TINY, "model_path": str(tiny_model),
-                                     "calibration_file": str(tmp_path / "c.yaml")})
+                                     "calibration_file": str(tmp_path / "c.yaml"), "queue_size": 1000})
     try:
         node._on_info(info_msg(*NOMINAL))
         sent = len(node.sent)
-        est = SimpleNamespace(accepted=False, reason="hold: diverged (loss nan), rolled back", confidence=0.0,
-                              loss=float("nan"), round=1, published=node.published, stamp=1.0)
-        node._on_estimate(est)
+        idle = 0
+        for i, f in enumerate(frames):
+            node._on_image(image_msg(f, 1.0 + 0.1 * i))
+            node.ingest_pending()
+            _, idle = node.worker_step(idle)
+        assert node.calibrator.rounds >= 1 and node.code is HoldReason.DIVERGED, node.reason
         level, message, values = node.diagnostics_values()
-        assert level == b"\x01" and message.startswith("hold: diverged") and values["diverged"] == "1"
+        assert level == b"\x01" and "bundle adjustment diverged" in message
+        assert int(values["diverged"]) == node.calibrator.rounds      # every round ran off, every one counted
         assert len(node.sent) == sent and not (tmp_path / "c.yaml").exists() and not node.faults
-        assert [x for _, x in node.recent_log if "diverged" in x] == ["round 1: hold: diverged (loss nan), rolled back"]
+        assert node.published.fx == NOMINAL[2]
+        assert len([x for _, x in node.recent_log if "diverged" in x]) == 1    # throttled: logged once
     finally:
         node.destroy_node()
 

@@ -168,7 +168,7 @@ def _solve_from(start: tuple[float, float, float]) -> PinholeCamera:
     offsets, px) -> its last candidate. The depth is a constant 15 m: the solve is depth-free."""
     import torch
 
-    from selfcal_ros.core.calib.window_estimator import WindowEstimator
+    from selfcal_ros.core.calib.window_estimator import Evidence, WindowEstimator
     from selfcal_ros.core.keyframes import Keyframe
 
     seq = generate("turns", 48, 3, 1242, 375)
@@ -185,7 +185,7 @@ def _solve_from(start: tuple[float, float, float]) -> PinholeCamera:
         est.push(Keyframe(i, 0.1 * i, net, grey=cv2.cvtColor(im, cv2.COLOR_RGB2GRAY)))
         if i >= 5 and i % 3 == 2 or i == len(seq.images) - 1:
             out = est.run_round(cam, depth_fn)
-            ev = out if not isinstance(out, str) else ev
+            ev = out if isinstance(out, Evidence) else ev
     assert ev is not None
     return ev.candidate
 

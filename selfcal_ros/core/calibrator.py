@@ -32,7 +32,7 @@ from selfcal_ros.core.bundle import Tracks, bundle_adjust, track_triplet
 from selfcal_ros.core.camera import CameraModel, PinholeCamera, get_camera_model
 from selfcal_ros.core.fisheye_camera import FisheyeCamera, lens_mask_from_max
 from selfcal_ros.core.fisheye_pose import pnp_pose_model, rotation_rates_model
-from selfcal_ros.core.calib.window_estimator import WindowEstimator
+from selfcal_ros.core.calib.window_estimator import NoEvidence, WindowEstimator
 from selfcal_ros.core.distortion import NO_LENS, DistortedPinhole, LensDistortion
 from selfcal_ros.core.gate import PARAM_NAMES, ConfidenceGate, GateConfig, GateDecision, HoldReason, observability
 from selfcal_ros.core.geometry import pixel_grid, pose_from_axisangle_translation, warp, warp_model
@@ -760,8 +760,9 @@ class OnlineCalibrator:
         free = tuple(n for n in PARAM_NAMES if n not in self.held_axes)
         ev = self.window.run_round(published, depth_fn, free)
         self.steps += cfg.steps_per_round
-        if isinstance(ev, str):
-            return self._hold(f"hold: {ev}; {_fmt_cam(published)} kept", stamp)
+        if isinstance(ev, NoEvidence):
+            return self._hold(f"hold: {ev.reason}; {_fmt_cam(published)} kept", stamp,
+                              code=HoldReason.DIVERGED if ev.diverged else HoldReason.NO_EVIDENCE)
         # A solve that ran off (implausible focal) is no warm start for the next round.
         if abs(ev.candidate.fx / self.nominal.scaled(*size).fx - 1) > cfg.gate.max_deviation:
             self.window.restart_from(published)
@@ -771,8 +772,9 @@ class OnlineCalibrator:
                                     observed=ev.observed, sigma_px=ev.sigma_px, why=ev.why)
         excitation = {**ev.excitation, **{f"sigma_{n}_px": v for n, v in ev.sigma_px.items()},
                       "ms_per_keyframe": ev.ms_per_keyframe, "landmarks": float(ev.result.landmarks)}
-        if cfg.refine_distortion:    # the candidate lens against the published one, px at the image rim
-            excitation["lens_shift_px"] = published.shape_distance_px(ev.candidate)
+        if cfg.refine_distortion:    # px at the image rim: the candidate lens against the published one, and the
+            excitation["lens_shift_px"] = published.shape_distance_px(ev.candidate)   # spread over the stable rounds
+            excitation["lens_spread_px"] = self.gate.shape_spread_px()
         with self._lock:
             if decision.accepted and self.image_size == size:
                 self.published = decision.camera

@@ -141,9 +141,14 @@ class ConfidenceGate:
         spread = max((max(getattr(c, n) for c in self.history) - min(getattr(c, n) for c in self.history)) / fx
                      for n in names if not _is_shape(n)) if any(not _is_shape(n) for n in names) else 0.0
         if any(_is_shape(n) for n in names):
-            h = list(self.history)
-            spread = max([spread] + [_shape_px(a, b) / fx for i, a in enumerate(h) for b in h[i + 1:]])
+            spread = max(spread, self.shape_spread_px() / fx)
         return spread
+
+    def shape_spread_px(self) -> float:
+        """Largest image displacement (px; a lens' k1, k2 at the image rim) between the shapes of two candidates in
+        the stability history: the shape's stability in pixels (0 for plain pinholes)."""
+        h = list(self.history)
+        return max([0.0] + [_shape_px(a, b) for i, a in enumerate(h) for b in h[i + 1:]])
 
     def decide(self, candidate: PinholeCamera, published: PinholeCamera, excitation: dict[str, float],
                loss_fn: Callable[[PinholeCamera], float], uncertainty: dict[str, float] | None = None,

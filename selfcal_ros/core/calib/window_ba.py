@@ -70,6 +70,7 @@ class WindowResult:
     reason: str = ""
     lens: LensDistortion | None = None       # the lens the solve ended at (refined k1, k2, or the held D)
     lens_cov: np.ndarray | None = None       # (2, 2) covariance of the refined (k1, k2), variance factor applied
+    diverged: bool = False                   # not ok because the solve ran off (non-finite): nothing was adopted
 
 
 def _optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, iterations: int,
@@ -521,7 +522,8 @@ class WindowBundle:
             return self._failed(f"bundle adjustment failed: {str(e).splitlines()[0][:120]}")
         cal = self.kind.at(result)
         if not all(math.isfinite(v) for v in cal.vector()) or cal.fx() <= 0 or cal.fy() <= 0:
-            return self._failed("bundle adjustment diverged (non-finite or negative focal length)")
+            return self._failed("bundle adjustment diverged (non-finite or negative focal length); the window's "
+                                "poses and points are kept from the last good solve", diverged=True)
         # Adopt the solution; reject the tracks that still do not fit (movers along their epipolar lines).
         self.kind = self.kind.with_cal(cal)
         for kf in train_order:
@@ -634,10 +636,10 @@ class WindowBundle:
         return ({"fx": float(d[0]), "fy": float(d[1]), "cx": float(d[3]), "cy": float(d[4])},
                 cov[5:7, 5:7].copy() if self.kind.names else None)
 
-    def _failed(self, reason: str) -> WindowResult:
+    def _failed(self, reason: str, diverged: bool = False) -> WindowResult:
         z = {"pitch": 0.0, "yaw": 0.0, "roll": 0.0}
         return WindowResult(self.camera, {n: math.inf for n in PARAMS}, dict(z), dict(z), 0, 0, 0, math.nan,
-                            math.nan, ok=False, reason=reason)
+                            math.nan, ok=False, reason=reason, diverged=diverged)
 
     # -- the gate's geometric A/B --------------------------------------------------------------------------
     def held_out_cost(self, tracker: WindowTracker, camera: PinholeCamera, held_kf: set[int], train_kf: set[int],

@@ -40,6 +40,13 @@ class Evidence:
     ms_per_keyframe: float
 
 
+@dataclass(frozen=True)
+class NoEvidence:
+    """A round without evidence: a one-line reason to hold, and whether the solve diverged (it was rolled back)."""
+    reason: str
+    diverged: bool = False
+
+
 @dataclass
 class WindowEstimator:
     window: int = 64
@@ -154,12 +161,12 @@ class WindowEstimator:
         return d[v, u].astype(np.float64)
 
     def run_round(self, start: PinholeCamera, depth_fn: DepthBatch, free: tuple[str, ...] = PARAMS
-                  ) -> Evidence | str:
+                  ) -> Evidence | NoEvidence:
         """Track what arrived, solve the window from `start` (image size; the warm start is the previous solve
-        unless None or of another size), and weigh the evidence. -> Evidence, or a one-line reason to hold."""
+        unless None or of another size), and weigh the evidence. -> Evidence, or why there is none."""
         t0 = time.perf_counter()
         if not self._pending and not self.tracker.frames:
-            return "no keyframes with a tracking image"
+            return NoEvidence("no keyframes with a tracking image")
         if self._pending:
             self._track_size = self._pending[-1].grey.shape[:2]
         grey_h, grey_w = self._track_size
@@ -185,8 +192,8 @@ class WindowEstimator:
             self.restart_from(start)                             # a failed solve is no warm start
             if self.tracker.lost_all > lost:
                 first = self.tracker.frames[0].kf
-                return f"every track was lost, the window restarted at keyframe {first}; {res.reason}"
-            return res.reason
+                return NoEvidence(f"every track was lost, the window restarted at keyframe {first}; {res.reason}")
+            return NoEvidence(res.reason, res.diverged)
         return self._evidence(res, start, ms)
 
     def _hold_unexcited(self, start: PinholeCamera, free: tuple[str, ...]) -> tuple[str, ...]:
