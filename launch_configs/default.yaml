@@ -36,6 +36,8 @@ recalibrator:
     min_loss_gain: 0.0
     min_change: 0.001
     min_change_sigmas: 1.0
+    departure_sigmas: 2.5
+    min_departure_gain: 0.003
     max_uncertainty: 0.02
     aggregate_rounds: 5
     holdout_every: 4

@@ -662,6 +662,7 @@ class RecalibratorNode(Node):
         still = (self.last_stamp - self.keyframe_stamp) if self.last_stamp is not None and \
             self.keyframe_stamp is not None else 0.0
         values = {"state": self.state, "confidence": f"{self.confidence:.3f}", "reason": self.reason,
+                  "hold_reason": self.code.value if self.code is not None else "",
                   "rounds": str(cal.rounds if cal else 0), "steps": str(cal.steps if cal else 0),
                   "loss": f"{self.last_loss:.5f}", "accepted": str(self.accepted),
                   "received": str(self.received), "frames": str(cal.frames_seen if cal else 0),

@@ -51,7 +51,8 @@ def _equidistant(cam: Camera | None) -> dict[str, Any] | None:
 
 def _round_entry(est, t: float, wall_s: float) -> dict[str, Any]:
     d = est.decision
-    return {"t": t, "wall_s": wall_s, "accepted": bool(d.accepted), "reason": d.reason, "round": est.round,
+    return {"t": t, "wall_s": wall_s, "accepted": bool(d.accepted), "reason": d.reason, "code": d.code.value,
+            "round": est.round,
             "confidence": d.confidence, "candidate": est.camera.as_dict(), "loss": est.loss,
             "loss_published": est.loss_published, "loss_candidate": est.loss_candidate,
             "excitation": est.excitation, "observable": est.observable}

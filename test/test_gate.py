@@ -122,3 +122,36 @@ def test_per_parameter_evidence_moves_only_what_it_observes_beyond_its_sigma():
     near = PinholeCamera(640, 192, GOOD.fx + 1.0, GOOD.fy + 1.0, GOOD.cx, GOOD.cy)
     d = gate.decide(near, d.camera, TURN, lower_for(near), observed=observed, sigma_px=sigma)
     assert not d.accepted and d.code == HoldReason.NO_CHANGE and "within 1 sigma" in d.reason, d.reason
+
+
+def test_leaving_the_nominal_takes_more_sigmas_and_a_real_A_B_gain_than_refining_an_accepted_K():
+    """With per-parameter sigmas, a parameter still at its nominal value departs only `departure_sigmas` away, and
+    only when the geometric A/B gains `min_departure_gain`; an accepted estimate is refined at `min_change_sigmas`.
+    The same cx offset (2 sigma) is held against the nominal and taken against an accepted K; a focal 5 sigma away
+    whose held-out cost improves by 0.02 % (what synthetic turns did from the true K) is held."""
+    from selfcal_ros.core.gate import HoldReason
+
+    observed = {"fx": True, "fy": True, "cx": True, "cy": False}
+    sigma = {"fx": 2.0, "fy": 2.0, "cx": 2.0, "cy": 3.0}
+    two_sigma_cx = NOMINAL.with_values({"cx": NOMINAL.cx - 4.0})
+    gate = ConfidenceGate(GateConfig(), NOMINAL)
+    for _ in range(3):
+        d = gate.decide(two_sigma_cx, NOMINAL, TURN, lower_for(two_sigma_cx), observed=observed, sigma_px=sigma)
+    assert not d.accepted and d.code == HoldReason.NO_CHANGE and "2.5 of the nominal" in d.reason, d.reason
+    accepted = NOMINAL.with_values({"fx": 400.0, "fy": 400.0, "cx": 310.0})   # the gate's own earlier estimate
+    moved = accepted.with_values({"cx": accepted.cx - 4.0})
+    gate = ConfidenceGate(GateConfig(), NOMINAL)
+    for _ in range(3):
+        d = gate.decide(moved, accepted, TURN, lower_for(moved), observed=observed, sigma_px=sigma)
+    assert d.accepted and d.camera.cx == moved.cx and d.changed == ("cx",), d.reason
+
+    far = NOMINAL.with_values({"fx": NOMINAL.fx + 10.0, "fy": NOMINAL.fy + 10.0})
+    flat = {far: 0.19448, NOMINAL: 0.19452}    # -0.02 %
+    gate = ConfidenceGate(GateConfig(), NOMINAL)
+    for _ in range(3):
+        d = gate.decide(far, NOMINAL, TURN, lambda c: flat[c], observed=observed, sigma_px=sigma)
+    assert not d.accepted and d.code == HoldReason.AB_FAILED and "leave the nominal's fx" in d.reason, d.reason
+    d = ConfidenceGate(GateConfig(min_departure_gain=0.0), NOMINAL)
+    for _ in range(3):
+        dd = d.decide(far, NOMINAL, TURN, lambda c: flat[c], observed=observed, sigma_px=sigma)
+    assert dd.accepted, dd.reason

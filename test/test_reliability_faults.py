@@ -211,7 +211,7 @@ def test_node_reports_a_diverged_round_and_publishes_nothing(ros_ctx, tiny_model
             _, idle = node.worker_step(idle)
         assert node.calibrator.rounds >= 1 and node.code is HoldReason.DIVERGED, node.reason
         level, message, values = node.diagnostics_values()
-        assert level == b"\x01" and "bundle adjustment diverged" in message
+        assert level == b"\x01" and "bundle adjustment diverged" in message and values["hold_reason"] == "diverged"
         assert int(values["diverged"]) == node.calibrator.rounds      # every round ran off, every one counted
         assert len(node.sent) == sent and not (tmp_path / "c.yaml").exists() and not node.faults
         assert node.published.fx == NOMINAL[2]

@@ -195,10 +195,13 @@ def test_the_solve_is_start_independent_at_kitti_size():
     principal point 10-20 px off. The window solve is warm-started from each and must end at one K: fx within
     0.3 % and cx within 1 px of each other, and fx within 1 % of the truth. (cy: 1.4 deg of pitch does not observe
     it, so the gate keeps it; its spread is not asserted.) Two starts at a time, one process each (2 cores)."""
+    import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
     starts = ((0.85, 20, -10), (0.9, -15, 8), (1.1, 12, 4), (1.2, -20, -5))
-    with ProcessPoolExecutor(2) as pool:
+    # spawned, not forked: a fork of this process after earlier tests ran GTSAM / torch (their thread pools) can
+    # deadlock the children on a lock some thread held at the fork (seen once: both workers waiting forever)
+    with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
         ends = list(pool.map(_solve_from, starts))
     truth_fx = generate("turns", 1, 3, 1242, 375).K[0, 0]
     fx = np.array([c.fx for c in ends])
@@ -208,46 +211,48 @@ def test_the_solve_is_start_independent_at_kitti_size():
     assert np.all(np.abs(fx / truth_fx - 1) < 0.01), fx / truth_fx - 1
 
 
-KITTI_SIZE = {   # selfcal synth arguments of the two 1242x375 replays
+BIG = ("--width", "1242", "--height", "375")
+REPLAYS = {   # selfcal synth arguments of the replays run side by side
     "movers": ("--motion", "turns", "--frames", "60", "--nominal-error", "0.15", "--movers", "3", "--noise", "2",
-               "--exposure", "0.2"),
-    "corner": ("--motion", "corner", "--frames", "51", "--nominal-error", "0.1")}
+               "--exposure", "0.2", *BIG),
+    "corner": ("--motion", "corner", "--frames", "51", "--nominal-error", "0.1", *BIG),
+    "true_nominal": ("--motion", "turns", "--frames", "60", "--seed", "13", "--nominal-error", "0")}
 
 
 @pytest.fixture(scope="module")
-def kitti_size_replays(tmp_path_factory) -> dict[str, dict]:
-    """The two 1242x375 bags synthesised and replayed side by side (each `selfcal` call is its own process, so
-    the 2 cores take both in about the time of the longer one) -> name -> replay report."""
+def replays(tmp_path_factory) -> dict[str, dict]:
+    """The REPLAYS bags synthesised and replayed two at a time (each `selfcal` call is its own process, so the 2
+    cores take them in about the time of the longest two) -> name -> replay report."""
     from concurrent.futures import ThreadPoolExecutor
 
     def run(name: str) -> dict:
         tmp = tmp_path_factory.mktemp(name)
         bag = tmp / f"{name}.mcap"
-        out = run_cli("synth", str(bag), *KITTI_SIZE[name], "--width", "1242", "--height", "375")
+        out = run_cli("synth", str(bag), *REPLAYS[name])
         assert out.returncode == 0, out.stderr
         return _replay(bag, tmp, _params(tmp))
 
     with ThreadPoolExecutor(2) as pool:
-        return dict(zip(KITTI_SIZE, pool.map(run, KITTI_SIZE)))
+        return dict(zip(REPLAYS, pool.map(run, REPLAYS)))
 
 
-def test_replay_with_movers_noise_and_exposure_at_kitti_size(kitti_size_replays):
+def test_replay_with_movers_noise_and_exposure_at_kitti_size(replays):
     """Turns at 1242x375, seed 0, 15 % nominal, with 3 independently moving cars, sensor noise (2 grey levels) and a
     drifting exposure (+-20 %). Measured: fx +0.71 %, cx +1.5 px (from -18 px), cy held at the nominal's +5.2 px
     (seed 3, in bench/NOTES.md: fx +1.15 %, cx -1.9 px), 50 s."""
-    r = kitti_size_replays["movers"]
+    r = replays["movers"]
     e = r["error"]
     assert abs(e["fx_pct"]) < 1.5 and abs(e["cx_px"]) < 3.0, r["final"]
     _never_worse(r)
 
 
-def test_replay_corner_at_kitti_size_recalibrates_the_focal_and_cx_and_holds_cy(kitti_size_replays):
+def test_replay_corner_at_kitti_size_recalibrates_the_focal_and_cx_and_holds_cy(replays):
     """A synthetic corner like the held-back real KITTI turn: one 98 deg turn in 51 frames at 1242x375, from a
     10 % wrong nominal (fx +10 %, cx -12.2 px, cy +3.5 px). The turn observes the focal and cx; with 1-3 deg of
     pitch cy is not observed and keeps the nominal's value (the cross-axis rule is off: with movers and noise it
     made cy worse than the nominal on two of three seeds, bench/NOTES.md session 7). Measured (session 6, cy then
     free): fx -0.54 %, cx -2.59 px, 5 accepts, 55 s (bench/results/starts_corner.json has four other starts)."""
-    r = kitti_size_replays["corner"]
+    r = replays["corner"]
     e = r["error"]
     assert abs(e["fx_pct"]) < 1.0 and abs(e["cx_px"]) < 3.0, r["final"]
     assert abs(r["initial_error"]["cx_px"]) > 10.0 and r["final"]["cx"] != pytest.approx(r["initial"]["cx"])
@@ -255,6 +260,20 @@ def test_replay_corner_at_kitti_size_recalibrates_the_focal_and_cx_and_holds_cy(
     _never_worse(r)
     walls = [g["wall_s"] for g in r["gate"]]                       # bench_starts' time to the first accept
     assert walls[0] > 0 and walls == sorted(walls) and walls[-1] <= r["wall_s"]
+
+
+def test_replay_from_the_true_K_publishes_nothing_worse(replays):
+    """A good nominal stays: turns seed 13 (60 frames, 640x192) from the true K. Its window estimate ends at fx
+    +1.8 % with an inflated 1-sigma of 1.1 %; before the departure rule the gate published fx +5.2 % (3.6 sigma,
+    a held-out gain of 0.02 %) and then +2.2 % (1.9 sigma). Leaving the nominal needs 2.5 sigma and a 0.3 % gain."""
+    from selfcal_ros.core.gate import HoldReason
+
+    r = replays["true_nominal"]
+    assert r["initial_error"]["fx_pct"] == 0.0 and len(r["gate"]) > 20
+    assert any(abs(g["candidate"]["fx"] / r["truth"]["fx"] - 1) > 0.01 for g in r["gate"])   # the pull is there
+    _never_worse(r)
+    codes = {g["code"] for g in r["gate"]}
+    assert codes <= {c.value for c in HoldReason} and HoldReason.ACCEPTED.value not in codes, codes
 
 
 def test_replay_shared_euroc_camera_standing_still_moves_nothing(tmp_path):

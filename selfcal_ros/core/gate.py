@@ -43,6 +43,12 @@ class GateConfig:
     min_change: float = 0.001         # proposals closer than this (relative to fx) to the published K are held
     max_uncertainty: float = 0.02     # largest 1-sigma of a changed parameter, relative to fx, where one is estimated
     min_change_sigmas: float = 1.0    # with per-parameter sigmas: a parameter moves only this many sigmas away
+    # Leaving the nominal (a parameter still at its nominal value) takes more evidence than refining an estimate
+    # the gate accepted: a parameter departs only this many sigmas away, and the geometric A/B (with per-parameter
+    # sigmas) must gain at least min_departure_gain. Why: from the true K, synthetic turns moved fx +5.2 % at
+    # 3.6 sigma for a 0.02 % A/B gain, and fx 0.9-2.2 % or cx 4-6 px at 1.5-1.9 sigma (bench/NOTES.md, session 9).
+    departure_sigmas: float = 2.5
+    min_departure_gain: float = 0.003
 
 
 class HoldReason(str, Enum):
@@ -134,6 +140,13 @@ class ConfidenceGate:
             self.nominal = nominal
         self.history.clear()
 
+    def _at_nominal(self, published) -> dict[str, bool]:
+        """Per parameter: whether `published` still holds the nominal's value (the shape parameters together)."""
+        p, n = published.as_dict(), self.nominal.as_dict()
+        same = {k: abs(p[k] - n.get(k, math.nan)) <= 1e-9 * max(abs(n.get(k, 1.0)), 1.0) for k in p}
+        shape = all(same[k] for k in p if _is_shape(k))
+        return {k: shape if _is_shape(k) else same[k] for k in p}
+
     def _spread(self, names: list[str]) -> float:
         """Largest (max - min) / mean fx over the history for the given parameters; shape parameters together as
         the largest pixel displacement between two candidates' shapes / mean fx."""
@@ -173,13 +186,15 @@ class ConfidenceGate:
         obs = (dict(observed) if observed is not None else
                observability(excitation, cfg.min_excitation_deg, cfg.aspect_tie, names_of(published)[len(PARAM_NAMES):]))
         take = dict(obs)
+        at_nominal = self._at_nominal(published)
         if sigma_px is not None:    # within noise of the published value: keep it (a change must be evidenced)
             c, p = candidate.as_dict(), published.as_dict()
+            k = {n: cfg.departure_sigmas if at_nominal[n] else cfg.min_change_sigmas for n in c}
             for n in PARAM_NAMES:
-                take[n] = take[n] and abs(c[n] - p[n]) >= cfg.min_change_sigmas * sigma_px.get(n, math.inf)
+                take[n] = take[n] and abs(c[n] - p[n]) >= k[n] * sigma_px.get(n, math.inf)
             shape_px = _shape_px(published, candidate)
             for n in [n for n in c if _is_shape(n) and n in sigma_px]:   # a lens' k1, k2: by the pixels they move
-                take[n] = take[n] and shape_px >= cfg.min_change_sigmas * sigma_px[n]
+                take[n] = take[n] and shape_px >= k[n] * sigma_px[n]
             if cfg.aspect_tie:
                 take["fx"] = take["fy"] = take["fx"] or take["fy"]
         proposal = _compose(candidate, published, take)
@@ -202,7 +217,8 @@ class ConfidenceGate:
         kept_text = f"; {', '.join(kept)} not observable, kept" if kept else ""
         if sigma_px is not None:
             within = [n for n in names if not take[n]]
-            kept_text += f"; {', '.join(within)} within {cfg.min_change_sigmas:g} sigma, kept" if within else ""
+            kept_text += (f"; {', '.join(within)} within {cfg.min_change_sigmas:g} sigma (of the nominal: "
+                          f"{cfg.departure_sigmas:g}), kept" if within else "")
 
         for n in names:
             dev = _deviation(proposal, self.nominal, n)
@@ -239,9 +255,10 @@ class ConfidenceGate:
         if change < cfg.min_change:
             if sigma_px is not None and not any(take[n] for n in names):
                 text = ", ".join(f"{n} {abs(candidate.as_dict()[n] - published.as_dict()[n]):.2f} < "
-                                 f"{cfg.min_change_sigmas * sigma_px.get(n, math.inf):.2f} px" for n in names)
+                                 f"{k[n] * sigma_px.get(n, math.inf):.2f} px" for n in names)
                 return hold(HoldReason.NO_CHANGE, f"hold: candidate within {cfg.min_change_sigmas:g} sigma of the "
-                            f"published K ({text})", math.sqrt(stab_conf * exc_conf), spread=spread)
+                            f"published K, {cfg.departure_sigmas:g} of the nominal ({text})",
+                            math.sqrt(stab_conf * exc_conf), spread=spread)
             return hold(HoldReason.NO_CHANGE, f"hold: candidate within {100 * change:.3f} % of the published K (min change "
                         f"{100 * cfg.min_change:.2f} %)", math.sqrt(stab_conf * exc_conf), spread=spread)
 
@@ -249,9 +266,13 @@ class ConfidenceGate:
         gain = (loss_p - loss_c) / loss_p if loss_p > 0 else 0.0
         conf = (stab_conf * exc_conf * _squash(gain, 0.01)) ** (1.0 / 3.0)
         ab = f"held-out loss {loss_p:.5f} -> {loss_c:.5f} ({-100 * gain:+.2f} %)"
-        if not math.isfinite(loss_c) or gain <= cfg.min_loss_gain:
-            return hold(HoldReason.AB_FAILED, f"hold: A/B test failed, {ab}, need a gain > {100 * cfg.min_loss_gain:.2f} %", conf,
-                        loss_candidate=loss_c, loss_published=loss_p, spread=spread)
+        departing = [n for n in changed if at_nominal[n]]
+        need = max(cfg.min_loss_gain, cfg.min_departure_gain) if sigma_px is not None and departing else \
+            cfg.min_loss_gain
+        if not math.isfinite(loss_c) or gain <= need:
+            leaving = f" to leave the nominal's {', '.join(departing)}" if need > cfg.min_loss_gain else ""
+            return hold(HoldReason.AB_FAILED, f"hold: A/B test failed, {ab}, need a gain > {100 * need:.2f} %"
+                        f"{leaving}", conf, loss_candidate=loss_c, loss_published=loss_p, spread=spread)
         return GateDecision(True, f"accepted: {ab}; spread {100 * spread:.2f} % over {cfg.stable_rounds} rounds; "
                             f"{excitation_text}; changed {', '.join(changed)}{kept_text}",
                             float(min(max(conf, 0.0), 1.0)), proposal, proposal, obs, changed, loss_c, loss_p, spread,
