@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing
-import os
 import subprocess
 import sys
 import tempfile
@@ -28,7 +27,7 @@ REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 sys.path.insert(0, str(REPO / "bench"))
 from bench_window import _worse  # noqa: E402
-from measure import cpu_model  # noqa: E402
+from measure import results_header  # noqa: E402
 
 LENS = (-0.28, 0.07, 0.0, 0.0, 0.0)
 TRUTH = [("turns", s, 640, 192, False) for s in (13, 5, 6)] + [("turns", s, 1242, 375, False) for s in (21, 22)] \
@@ -87,11 +86,7 @@ def main() -> int:
         for row in ex.map(_case, specs):
             print(json.dumps(row), flush=True)
             rows.append(row)
-    commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
-    doc = {"commit": commit, "command": "python bench/bench_gate.py " + " ".join(f"'{v}'" if v.startswith("{") else v
-                                                                                for v in sys.argv[1:]),
-           "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "machine": cpu_model(),
-           "loadavg": os.getloadavg(), "rows": rows}
+    doc = {**results_header("bench/bench_gate.py"), "rows": rows}
     Path(a.out).write_text(json.dumps(doc, indent=1) + "\n")
     print(f"wrote {a.out}")
     return 0

@@ -104,7 +104,6 @@ def bench_decode(n: int = 200) -> dict:
 def bench_latency(model: str, rates: list[float], seconds: float) -> dict:
     """Node in its own process; this process publishes moving 1242x375 rgb8 images + camera_info at each rate
     and reads the node's own callback timing and drop counters from /diagnostics."""
-    import numpy as np
     import rclpy
     from sensor_msgs.msg import CameraInfo, Image
 

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 import tempfile
@@ -25,7 +24,7 @@ import yaml
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 sys.path.insert(0, str(REPO / "bench"))
-from measure import cpu_model  # noqa: E402
+from measure import results_header  # noqa: E402
 
 KITTI = REPO.parent / "shared" / "data" / "kitti_raw_2011_09_26_sfnd78" / "2011_09_26" / "2011_09_26_drive_sfnd_sync"
 
@@ -103,10 +102,7 @@ def main() -> int:
                 row = {"bag": name, "estimator": est, **_replay(bag, _params(tmp, base, est), tmp)}
                 print(json.dumps(row), flush=True)
                 rows.append(row)
-    commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
-    doc = {"commit": commit, "command": "python bench/bench_window.py " + " ".join(sys.argv[1:]),
-           "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "machine": cpu_model(),
-           "loadavg": os.getloadavg(), "rows": rows}
+    doc = {**results_header("bench/bench_window.py"), "rows": rows}
     Path(args.out).write_text(json.dumps(doc, indent=1) + "\n")
     print(f"wrote {args.out}")
     return 0

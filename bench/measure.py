@@ -100,6 +100,17 @@ def cpu_model() -> str:
     return ""
 
 
+def results_header(script: str) -> dict:
+    """What every bench/results/*.json records first: the git commit, the command (`script` and this process'
+    arguments), the UTC date, the machine and the load average."""
+    repo = Path(__file__).resolve().parents[1]
+    commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True).stdout.strip()
+    args = " ".join(f"'{a}'" if " " in a or "{" in a else a for a in sys.argv[1:])
+    return {"commit": commit, "command": f"python {script} {args}".strip(),
+            "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "machine": cpu_model(),
+            "loadavg": os.getloadavg()}
+
+
 def bench_publisher(name: str):
     """A publisher node for the node benchmarks (rclpy already initialised): (node, image publisher, camera_info
     publisher, diag), where diag is kept updated with the recalibrator's latest /diagnostics key-values."""

@@ -3,18 +3,17 @@ from __future__ import annotations
 
 import numpy as np
 
+from selfcal_ros.core.camera import PinholeCamera
+
 # KITTI raw 2011_09_26 rectified colour camera (P_rect_02) at its 1242x375 size: the default synthetic camera.
 KITTI_K = np.array([[721.5377, 0.0, 609.5593], [0.0, 721.5377, 172.8540], [0.0, 0.0, 1.0]])
 KITTI_SIZE = (1242, 375)
 
 
 def scale_K(K: np.ndarray, from_size: tuple[int, int], to_size: tuple[int, int]) -> np.ndarray:
-    """K (3, 3) for an image resized from (w, h) to (w', h'): rows scaled by w'/w and h'/h (monodepth2's
-    convention, the one KITTI-trained models use)."""
-    K = np.array(K, np.float64)
-    K[0] *= to_size[0] / from_size[0]
-    K[1] *= to_size[1] / from_size[1]
-    return K
+    """K (3, 3) for an image resized from (w, h) to (w', h'): the project's one scaling rule,
+    PinholeCamera.scaled (pixel centres map onto pixel centres, as cv2.resize maps them)."""
+    return PinholeCamera.from_K(K, *from_size).scaled(*to_size).K
 
 
 def make_K(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
@@ -46,14 +45,8 @@ def perturb_K(K: np.ndarray, error: float, seed: int) -> np.ndarray:
 
 def camera_info_dict(K: np.ndarray, width: int, height: int, frame_id: str = "camera",
                      d: list[float] | None = None, distortion_model: str = "plumb_bob") -> dict:
-    """CameraInfo plain data for an undistorted/rectified camera: R = I, P = [K | 0]."""
-    K = np.asarray(K, np.float64)
-    P = np.zeros((3, 4))
-    P[:, :3] = K
-    return {"width": int(width), "height": int(height), "distortion_model": distortion_model,
-            "d": [float(x) for x in (d if d is not None else [0.0] * 5)],
-            "k": [float(x) for x in K.ravel()], "r": [float(x) for x in np.eye(3).ravel()],
-            "p": [float(x) for x in P.ravel()], "frame_id": frame_id}
+    """CameraInfo plain data of K (3, 3, no skew) and D: PinholeCamera.to_camera_info, the one codec."""
+    return PinholeCamera.from_K(K, int(width), int(height)).to_camera_info(d, distortion_model, frame_id)
 
 
 def K_from_camera_info(info: dict) -> np.ndarray:
