@@ -38,7 +38,10 @@ def test_a_lens_camera_keeps_its_D_at_every_size_and_measures_a_D_change_in_rim_
 
 def test_the_gate_moves_k1_k2_only_beyond_their_rim_sigma_and_keeps_the_rest_of_D():
     """k1, k2 are shape parameters for the gate: a candidate lens within its 1-sigma (in rim pixels) of the
-    published one is not taken; one well beyond it is, after the stability rounds and the A/B test."""
+    published one is not taken; one well beyond it is, after the stability rounds and the A/B test. The focal and
+    the lens were estimated together, so a focal beyond its sigma takes its lens along: never a focal fitted to
+    one lens published with another (measured with refine from a 15 % focal and a 30 % k1 before this rule: the
+    focal alone left the nominal at 2.5 sigma, the lens not, fx +6.2 %)."""
     published = DistortedPinhole.of(CAM, LensDistortion("plumb_bob", (-0.196, 0.07, 1e-4, 0.0, 0.0)))
     obs = {n: True for n in ("fx", "fy", "cx", "cy", "k1", "k2")}
     sigma = {"fx": 1.0, "fy": 1.0, "cx": 1.0, "cy": 1.0, "k1": 2.0, "k2": 2.0}
@@ -49,9 +52,12 @@ def test_the_gate_moves_k1_k2_only_beyond_their_rim_sigma_and_keeps_the_rest_of_
         return [gate.decide(candidate, published, {"yaw": 1.0, "pitch": 0.3}, loss, observed=obs,
                             sigma_px=sigma) for _ in range(3)][-1]
 
-    near = published.with_values({"k1": -0.1965, "fx": 380.0})
+    near = published.with_values({"k1": -0.1965})
     d = decide(near)
     assert d.proposal.lens == published.lens and published.shape_distance_px(near) < 2.0
+    focal = published.with_values({"k1": -0.1965, "fx": 380.0, "fy": 380.0})
+    d = decide(focal)
+    assert d.proposal.fx == 380.0 and d.proposal.lens == focal.lens, d.reason
     far = published.with_values({"k1": -0.28, "k2": 0.072})
     d = decide(far)
     assert d.accepted and "k1" in d.changed and published.shape_distance_px(far) > 20.0

@@ -197,6 +197,11 @@ class ConfidenceGate:
                 take[n] = take[n] and shape_px >= k[n] * sigma_px[n]
             if cfg.aspect_tie:
                 take["fx"] = take["fy"] = take["fx"] or take["fy"]
+            shape = [n for n in c if _is_shape(n) and n in sigma_px]
+            if shape:   # estimated with the focal (they trade): taken with it or not at all, never a focal alone
+                group = ("fx", "fy", *shape)
+                joint = any(take[n] for n in group) and all(obs[n] for n in group)
+                take.update({n: joint for n in group})
         proposal = _compose(candidate, published, take)
         rot = math.hypot(excitation.get("yaw", 0.0), excitation.get("pitch", 0.0))
         exc_conf = _squash(rot, cfg.min_excitation_deg)
