@@ -132,8 +132,8 @@ def test_same_seed_identical_bytes_other_seed_differs():
 def test_default_K_and_nominal_error():
     K = default_K(640, 192)
     np.testing.assert_allclose([K[0, 0], K[1, 1], K[0, 2], K[1, 2]],
-                               [721.5377 * 640 / 1242, 721.5377 * 192 / 375, 610.0593 * 640 / 1242 - 0.5,
-                                173.3540 * 192 / 375 - 0.5])    # PinholeCamera.scaled's pixel-centre rule
+                               [721.5377 * 640 / 1242, 721.5377 * 192 / 375, 609.5593 * 640 / 1242,
+                                172.8540 * 192 / 375])
     seq = generate("stationary", frames=1, seed=4, width=64, height=32, nominal_error=0.05)
     ratio = np.array([seq.K_nominal[i, j] / seq.K[i, j] for i, j in ((0, 0), (1, 1), (0, 2), (1, 2))])
     # focal error on fx and fy alike (the pixel aspect is kept), principal point a fifth of it

@@ -11,9 +11,12 @@ KITTI_SIZE = (1242, 375)
 
 
 def scale_K(K: np.ndarray, from_size: tuple[int, int], to_size: tuple[int, int]) -> np.ndarray:
-    """K (3, 3) for an image resized from (w, h) to (w', h'): the project's one scaling rule,
-    PinholeCamera.scaled (pixel centres map onto pixel centres, as cv2.resize maps them)."""
-    return PinholeCamera.from_K(K, *from_size).scaled(*to_size).K
+    """K (3, 3) for an image resized from (w, h) to (w', h'): rows scaled by w'/w and h'/h (monodepth2's
+    convention; not PinholeCamera.scaled's pixel-centre rule: see docs/DESIGN.md §7 for why both remain)."""
+    K = np.array(K, np.float64)
+    K[0] *= to_size[0] / from_size[0]
+    K[1] *= to_size[1] / from_size[1]
+    return K
 
 
 def make_K(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
