@@ -27,7 +27,7 @@ REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 sys.path.insert(0, str(REPO / "bench"))
 from bench_window import _worse  # noqa: E402
-from measure import results_header  # noqa: E402
+from measure import write_results  # noqa: E402
 
 LENS = (-0.28, 0.07, 0.0, 0.0, 0.0)
 TRUTH = [("turns", s, 640, 192, False) for s in (13, 5, 6)] + [("turns", s, 1242, 375, False) for s in (21, 22)] \
@@ -86,9 +86,7 @@ def main() -> int:
         for row in ex.map(_case, specs):
             print(json.dumps(row), flush=True)
             rows.append(row)
-    doc = {**results_header("bench/bench_gate.py"), "rows": rows}
-    Path(a.out).write_text(json.dumps(doc, indent=1) + "\n")
-    print(f"wrote {a.out}")
+    write_results(a.out, "bench/bench_gate.py", rows=rows)
     return 0
 
 

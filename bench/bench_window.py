@@ -24,7 +24,7 @@ import yaml
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 sys.path.insert(0, str(REPO / "bench"))
-from measure import results_header  # noqa: E402
+from measure import write_results  # noqa: E402
 
 KITTI = REPO.parent / "shared" / "data" / "kitti_raw_2011_09_26_sfnd78" / "2011_09_26" / "2011_09_26_drive_sfnd_sync"
 
@@ -102,9 +102,7 @@ def main() -> int:
                 row = {"bag": name, "estimator": est, **_replay(bag, _params(tmp, base, est), tmp)}
                 print(json.dumps(row), flush=True)
                 rows.append(row)
-    doc = {**results_header("bench/bench_window.py"), "rows": rows}
-    Path(args.out).write_text(json.dumps(doc, indent=1) + "\n")
-    print(f"wrote {args.out}")
+    write_results(args.out, "bench/bench_window.py", rows=rows)
     return 0
 
 

@@ -111,6 +111,12 @@ def results_header(script: str) -> dict:
             "loadavg": os.getloadavg()}
 
 
+def write_results(out: str | Path, script: str, **body) -> None:
+    """bench/results JSON: results_header(script) then `body`, written to `out`."""
+    Path(out).write_text(json.dumps({**results_header(script), **body}, indent=1) + "\n")
+    print(f"wrote {out}")
+
+
 def bench_publisher(name: str):
     """A publisher node for the node benchmarks (rclpy already initialised): (node, image publisher, camera_info
     publisher, diag), where diag is kept updated with the recalibrator's latest /diagnostics key-values."""
