@@ -193,11 +193,11 @@ class ConfidenceGate:
             for n in PARAM_NAMES:
                 take[n] = take[n] and abs(c[n] - p[n]) >= k[n] * sigma_px.get(n, math.inf)
             shape_px = _shape_px(published, candidate)
-            for n in [n for n in c if _is_shape(n) and n in sigma_px]:   # a lens' k1, k2: by the pixels they move
+            shape = [n for n in c if _is_shape(n) and n in sigma_px]
+            for n in shape:                           # a lens' k1, k2: by the pixels they move
                 take[n] = take[n] and shape_px >= k[n] * sigma_px[n]
             if cfg.aspect_tie:
                 take["fx"] = take["fy"] = take["fx"] or take["fy"]
-            shape = [n for n in c if _is_shape(n) and n in sigma_px]
             if shape:   # estimated with the focal (they trade): taken with it or not at all, never a focal alone
                 group = ("fx", "fy", *shape)
                 joint = any(take[n] for n in group) and all(obs[n] for n in group)
