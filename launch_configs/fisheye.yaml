@@ -23,6 +23,12 @@ recalibrator:
     ba_huber_px: 1.0
     steps_per_round: 10
     triplets_per_step: 4
+    learn_online: true
+    learn_steps: 4
+    corner_weight: 0.1
+    pose_pull_weight: 0.01
+    learned_sigma_floor: 0.05
+    max_disagreement_sigmas: 3.0
     buffer_size: 64
     lr_intrinsics: 0.01
     lr_pose: 0.0001

@@ -132,6 +132,7 @@ class RecalibratorNode(Node):
         self.state, self.reason, self.confidence, self.last_loss = "waiting for camera_info", "", 0.0, float("nan")
         self.code: HoldReason | None = None   # the last round's decision, machine-readable
         self.lens_values: dict[str, float] = {}
+        self.learned_values: dict[str, str] = {}     # the learned path's K and 1-sigma after the last round
         self.accepted = 0
         self.frame_id, self.last_stamp = "", None
         self.keyframe_stamp: float | None = None   # stamp of the newest keyframe (stationary detection)
@@ -582,6 +583,11 @@ class RecalibratorNode(Node):
             # a refined lens' stability, px at the image rim (its shift against the published lens, its spread
             # over the stable rounds, its 1-sigma)
             self.lens_values = {k: v for k, v in est.excitation.items() if k in LENS_DIAGNOSTICS}
+            if est.learned is not None:
+                self.learned_values = {**{f"learned_{k}": f"{v:.3f}" for k, v in
+                                          est.learned.camera.pinhole.as_dict().items()},
+                                       "learned_sigma_fx_pct": f"{100 * est.learned.sigma_rel:.3f}",
+                                       "learned_settled": str(est.learned.settled)}
         if est.accepted:
             self.accepted += 1
             self.get_logger().info(f"round {est.round}: {est.reason}; K {_fmt(est.published)}")
@@ -682,6 +688,8 @@ class RecalibratorNode(Node):
             values.update({k: f"{v:.3f}" if i < 4 else f"{v:.6f}"
                            for i, (k, v) in enumerate(self.published.as_dict().items())})
         values.update({k: f"{v:.3f}" for k, v in self.lens_values.items()})
+        values.update(self.learned_values)
+        values["net_steps"] = str(cal.net_steps if cal else 0)
         values["camera_model"] = self.params["camera_model"]
         if self.params["camera_model"] != "pinhole":
             # The native parameters above (fx .. and the shape), the published form, and how well the published
@@ -692,7 +700,7 @@ class RecalibratorNode(Node):
         message = self.reason or self.state
         if faults or self.model_error:
             level, message = DiagnosticStatus.ERROR, "; ".join([*faults, self.model_error or ""]).strip("; ")
-        elif self.published is None or self.save_error or self.code is HoldReason.DIVERGED:
+        elif self.published is None or self.save_error or self.code in (HoldReason.DIVERGED, HoldReason.DISAGREEMENT):
             level = DiagnosticStatus.WARN
             message = self.save_error or message
         else:

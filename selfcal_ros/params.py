@@ -61,6 +61,19 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("steps_per_round", 10, "Steps in one round: photometric fine-tuning steps, or Levenberg-Marquardt "
               "iterations of the bundle estimator", 1, 1000),
     ParamSpec("triplets_per_step", 4, "Triplets per fine-tuning batch", 1, 64),
+    ParamSpec("learn_online", True, "Window estimator: after each geometric round, steps_per_round gradient steps "
+              "of the IntrinsicNet and the pose net (photometric loss, tracked-corner reprojection, a pull toward "
+              "the bundle's rotations); its K is a second estimate the gate cross-checks"),
+    ParamSpec("learn_steps", 4, "Learned path: gradient steps per round (CPU: ~0.15 s each at 320x96 with 4 "
+              "triplets)", 1, 1000),
+    ParamSpec("corner_weight", 0.1, "Learned path: weight of the tracked corners' Huber reprojection error (net "
+              "px)", 0.0, 100.0),
+    ParamSpec("pose_pull_weight", 0.01, "Learned path: weight per squared degree between the pose net's and the "
+              "bundle's rotations", 0.0, 100.0),
+    ParamSpec("learned_sigma_floor", 0.05, "Learned path: least relative 1-sigma of its focal (the accuracy it is "
+              "trusted to; measured in bench/results/learned.json)", 1e-6, 1.0),
+    ParamSpec("max_disagreement_sigmas", 3.0, "An accept holds when the learned and the geometric focal are further "
+              "outside the span from the published to the geometric focal than this many combined 1-sigmas", 0.0, 1000.0),
     ParamSpec("buffer_size", 64, "Most triplets kept in the buffer (oldest dropped)", 3, 10000),
     ParamSpec("lr_intrinsics", 1e-2, "Adam learning rate of the IntrinsicNet", 0.0, 1.0),
     ParamSpec("lr_pose", 1e-4, "Adam learning rate of the pose net (decoder; used when pose_refine is off)",

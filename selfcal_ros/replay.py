@@ -55,7 +55,12 @@ def _round_entry(est, t: float, wall_s: float) -> dict[str, Any]:
             "round": est.round,
             "confidence": d.confidence, "candidate": est.camera.as_dict(), "loss": est.loss,
             "loss_published": est.loss_published, "loss_candidate": est.loss_candidate,
-            "excitation": est.excitation, "observable": est.observable}
+            "excitation": est.excitation, "observable": est.observable,
+            "learned": None if est.learned is None else {**est.learned.camera.pinhole.as_dict(),
+                                                         "sigma_rel": est.learned.sigma_rel,
+                                                         "settled": est.learned.settled,
+                                                         "loss_first": est.learned.loss_first,
+                                                         "loss_last": est.learned.loss_last}}
 
 
 def replay(bag: str | Path, params: dict[str, Any], log: Callable[[str], None] | None = None) -> dict[str, Any]:
@@ -128,7 +133,7 @@ def replay(bag: str | Path, params: dict[str, Any], log: Callable[[str], None] |
         reason = (f"no round ran: {cal.keyframes} keyframes of {frames} frames (image motion below "
                   f"{params['min_keyframe_motion_px']} px, or time gaps > {params['max_time_gap_s']} s), "
                   f"{len(cal.buffer)} triplets; the nominal K stays published")
-    return {"reason": reason, "frames": frames, "steps": cal.steps, "rounds": cal.rounds, "keyframes": cal.keyframes,
+    return {"reason": reason, "frames": frames, "steps": cal.steps, "net_steps": cal.net_steps, "rounds": cal.rounds, "keyframes": cal.keyframes,
             "wall_s": time.perf_counter() - t_start,
             "image_size": list(size) if size else None,
             "initial": initial.as_dict(), "truth": truth_img.as_dict() if truth_img else None,

@@ -1,19 +1,24 @@
 """OnlineCalibrator: frames in -> keyframes -> estimation rounds -> gated estimates of K.
 
 ROS-free and synchronous, so `selfcal replay` and the node drive exactly the same code, and a replay is
-deterministic for a seed. What is learned, and what is frozen (why: CPU budget and DESIGN.md's error analysis):
+deterministic for a seed. What is learned, and what is frozen (why: CPU budget and docs/DESIGN.md's error analysis):
 - depth: frozen; each buffered target's depth is computed once (depth net under no_grad, or a given depth_fn)
 - pose: the pose encoder is frozen and its features are cached once per keyframe pair; the pose *decoder* is
-  fine-tuned (Adam, lr_pose), so pose still adapts to the K being learned at a fraction of the cost
-- K: an IntrinsicNet at the net size, initialised from the published K (Adam, lr_intrinsics)
-Each round (estimator "photometric") = `steps_per_round` steps over random training triplets; the round's estimate
-is the mean K of its second half (Polyak average). With the estimator "bundle" (the fisheye default) a round is
-`steps_per_round` Levenberg-Marquardt iterations of a sparse bundle adjustment over all training triplets
+  fine-tuned (Adam, lr_pose) by the learned path; the photometric estimator with pose_refine (its default) fits
+  free per-triplet poses instead and leaves the decoder as it is
+- K: an IntrinsicNet at the net size, initialised from the published K at every reset (Adam, lr_intrinsics)
+With the estimator "window" (the pinhole default) a round is one GTSAM solve of the tracks kept across the keyframe
+window (core/calib/), its evidence is per parameter, and its A/B is a cross-validated reprojection cost on held-out
+keyframes; then (learn_online) `learn_steps` gradient steps of the IntrinsicNet and the pose decoder on the
+buffered triplets: the photometric loss plus the tracked corners' reprojection and a weak pull toward the bundle's
+rotations (core/calib/learned.py). The learned K is a second estimate: when it contradicts the geometric move, the
+round holds (HoldReason.DISAGREEMENT); the published K is otherwise the gate's decision over the geometric one.
+Each round of the estimator "photometric" = `steps_per_round` steps over random training triplets; the round's
+estimate is the mean K of its second half (Polyak average). With the estimator "bundle" (the fisheye default) a
+round is `steps_per_round` Levenberg-Marquardt iterations of a sparse bundle adjustment over all training triplets
 (core/bundle.py: tracked corners, free poses and corner depths, the frozen depth as prior, K shared); for both the
 candidate is the median over the last `aggregate_rounds` rounds and the gate's A/B is photometric, on held-out
-triplets. With the estimator "window" (the pinhole default) a round is one GTSAM solve of the tracks kept across
-the keyframe window (core/calib/), its evidence is per parameter, and its A/B is a cross-validated reprojection
-cost on held-out keyframes.
+triplets.
 """
 from __future__ import annotations
 
@@ -32,6 +37,8 @@ from selfcal_ros.core.bundle import Tracks, bundle_adjust, track_triplet
 from selfcal_ros.core.camera import CameraModel, PinholeCamera, get_camera_model
 from selfcal_ros.core.fisheye_camera import FisheyeCamera, lens_mask_from_max
 from selfcal_ros.core.fisheye_pose import pnp_pose_model, rotation_rates_model
+from selfcal_ros.core.calib.learned import (LearnedEstimate, bundle_rotations, corner_reprojection, disagreement,
+                                            learned_sigma, triplet_corners)
 from selfcal_ros.core.calib.window_estimator import NoEvidence, WindowEstimator
 from selfcal_ros.core.distortion import NO_LENS, DistortedPinhole, LensDistortion
 from selfcal_ros.core.gate import PARAM_NAMES, ConfidenceGate, GateConfig, GateDecision, HoldReason, observability
@@ -90,6 +97,15 @@ class CalibratorConfig:
     holdout_every: int = 4
     holdout_triplets: int = 8
     aggregate_rounds: int = 5
+    # The learned path (window estimator): after each geometric round, learn_steps gradient steps of the
+    # IntrinsicNet and the pose decoder on the buffered triplets (core/calib/learned.py).
+    learn_online: bool = True
+    learn_steps: int = 4                # gradient steps per round (CPU: ~0.15 s each at 320x96, 4 triplets)
+    corner_weight: float = 0.1          # the tracked corners' Huber reprojection error (net px) in the loss
+    pose_pull_weight: float = 0.01      # per squared degree between the pose net's and the bundle's rotations
+    # The learned focal's relative 1-sigma is at least this: its measured error (bench/results/learned.json).
+    learned_sigma_floor: float = 0.05
+    max_disagreement_sigmas: float = 3.0   # learned and geometric focal further apart than this (combined): hold
     seed: int = 0
     gate: GateConfig = field(default_factory=GateConfig)
 
@@ -116,6 +132,7 @@ class Estimate:
     observable: dict[str, bool]
     decision: GateDecision
     published: Camera                   # what is published after this round
+    learned: LearnedEstimate | None = None   # the learned path's K after this round (window estimator)
 
     @property
     def accepted(self) -> bool:
@@ -265,6 +282,7 @@ class OnlineCalibrator:
         self.keyframes_since_round = 0
         self.rounds = 0
         self.steps = 0
+        self.net_steps = 0                      # gradient steps of the nets (the learned path)
         self._last_stamp: float | None = None
         self._last_kf_grey: np.ndarray | None = None
         self._kf_index = 0
@@ -317,6 +335,8 @@ class OnlineCalibrator:
             + ([{"params": shape, "lr": cfg.lr_intrinsics * cfg.lr_shape_scale}] if shape else []))
         self.rng = np.random.default_rng(cfg.seed)
         self.round_estimates: deque[Camera] = deque(maxlen=cfg.aggregate_rounds)
+        self._learned_fx: list[dict[str, float]] = []   # the learned fx .. cy after each recent round (image px)
+        self._learned_steps = 0
         self.gate.reset()
 
     def pop_events(self) -> list[str]:
@@ -524,9 +544,7 @@ class OnlineCalibrator:
         succeeds (see pose_init: the pose net's guess is a poor start), else the pose net. A fisheye's PnP runs on
         its rays (fisheye_pose.pnp_pose_model), with `camera`'s model unprojecting the tracked corners."""
         with torch.no_grad():
-            aa, tr = self._net_motion(batch)
-        n = len(batch)
-        m = torch.stack([torch.cat([aa[:n], tr[:n]], 1), torch.cat([aa[n:], tr[n:]], 1)], 1)
+            m = _motion_rows(*self._net_motion(batch))
         if self.fisheye:
             cam_net, lens = camera.scaled(self.config.net_width, self.config.net_height), self._lens_numpy()
 
@@ -766,10 +784,19 @@ class OnlineCalibrator:
         # A solve that ran off (implausible focal) is no warm start for the next round.
         if abs(ev.candidate.fx / self.nominal.scaled(*size).fx - 1) > cfg.gate.max_deviation:
             self.window.restart_from(published)
-        self.intrinsics.set_camera(ev.candidate.pinhole.scaled(cfg.net_width, cfg.net_height))
+        learned = None
+        if cfg.learn_online:
+            learned = self._learn_round(stamp, size)
+            if isinstance(learned, Estimate):
+                return learned
         rates = {"yaw": ev.excitation["yaw_rate"], "pitch": ev.excitation["pitch_rate"]}
         decision = self.gate.decide(ev.candidate, published, rates, self.window.held_out_cost,
                                     observed=ev.observed, sigma_px=ev.sigma_px, why=ev.why)
+        # Both outcomes state what the geometry says K is (move to the candidate / stay): the learned K must not
+        # contradict either.
+        if decision.code in (HoldReason.ACCEPTED, HoldReason.NO_CHANGE) and learned is not None \
+                and math.isfinite(learned.sigma_rel):
+            decision = self._cross_check(decision, learned, ev.sigma_px.get("fx", math.inf), published)
         excitation = {**ev.excitation, **{f"sigma_{n}_px": v for n, v in ev.sigma_px.items()},
                       "ms_per_keyframe": ev.ms_per_keyframe, "landmarks": float(ev.result.landmarks)}
         if cfg.refine_distortion:    # px at the image rim: the candidate lens against the published one, and the
@@ -781,7 +808,127 @@ class OnlineCalibrator:
             self.rounds += 1
             return Estimate(self.rounds, stamp, ev.candidate, ev.candidate, ev.result.rms_px,
                             decision.loss_published, decision.loss_candidate, excitation, ev.observed, decision,
-                            self.published)
+                            self.published, learned)
+
+    def _cross_check(self, decision: GateDecision, learned: LearnedEstimate, sigma_fx_px: float,
+                     published: Camera) -> GateDecision:
+        """An accept (or a no-change hold) stands only while the learned focal lies between the published and the
+        geometric focal, within max_disagreement_sigmas combined sigmas (learned.disagreement); otherwise the round
+        holds with HoldReason.DISAGREEMENT, both estimates in the reason."""
+        cfg = self.config
+        proposal = decision.camera
+        k = disagreement(learned.camera.fx, learned.sigma_rel, published.fx, proposal.fx, sigma_fx_px / proposal.fx)
+        if k <= cfg.max_disagreement_sigmas:
+            return decision
+        gap = 100 * (learned.camera.fx / proposal.fx - 1)
+        return replace(decision, accepted=False, camera=published, code=HoldReason.DISAGREEMENT, changed=(),
+                       reason=f"hold: the learned K (fx {learned.camera.fx:.1f}) and the geometric K (fx "
+                              f"{proposal.fx:.1f}) disagree: {gap:+.2f} %, {k:.1f} combined sigma beyond the move "
+                              f"from the published fx {published.fx:.1f} (max {cfg.max_disagreement_sigmas:g}); "
+                              f"{_fmt_cam(published)} kept")
+
+    def _learn_round(self, stamp: float, size: tuple[int, int]) -> LearnedEstimate | Estimate | None:
+        """learn_steps gradient steps of the IntrinsicNet and the pose decoder on the training triplets
+        (_learned_objective) -> the learned K, the held Estimate of a diverged round (learning state rolled back),
+        or None (no triplet to learn on).
+
+        One host sync per round: the losses and the finiteness checks are read once, after the last step."""
+        cfg = self.config
+        with self._lock:
+            train = self.buffer.train()
+        if not train:
+            return None
+        self._fill_caches(train)
+        geo = self._geometry(train)
+        snapshot = self._snapshot()
+        losses, batch = [], []
+        for _ in range(cfg.learn_steps):
+            idx = self.rng.choice(len(train), size=cfg.triplets_per_step, replace=len(train) < cfg.triplets_per_step)
+            batch = [train[i] for i in idx]
+            loss = self._learned_objective(batch, geo)
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            self.optimizer.step()
+            losses.append(loss.detach())
+        params = torch.cat([p.detach().reshape(-1) for p in self.intrinsics.trainable_parameters()])
+        checked = torch.cat([torch.stack(losses), params]).cpu()     # the round's one host sync
+        if not bool(torch.isfinite(checked).all()):
+            return self._diverged(snapshot, cfg.learn_steps - 1, batch, stamp)
+        self.net_steps += len(losses)
+        self._learned_steps += len(losses)
+        now = self.intrinsics.camera().scaled(*size)
+        self._learned_fx.append(now.as_dict())
+        del self._learned_fx[:-cfg.aggregate_rounds]
+        # The estimate: the median over the recent rounds (one step moves the focal by ~0.5 %, so single rounds wobble)
+        camera = PinholeCamera(*size, **{n: float(np.median([v[n] for v in self._learned_fx])) for n in PARAM_NAMES})
+        sigma, settled = learned_sigma([v["fx"] for v in self._learned_fx], cfg.learned_sigma_floor)
+        return LearnedEstimate(camera, sigma, settled, self._learned_steps, float(checked[0]),
+                               float(checked[len(losses) - 1]))
+
+    def _geometry(self, triplets: list[Triplet]) -> dict[int, tuple]:
+        """triplet id -> (its corners tracked into both sources or None, the bundle's (2, 3) rotations or None),
+        from the window as the last round left it."""
+        tracker, bundle = self.window.tracker, self.window.bundle
+        poses = bundle.poses if bundle is not None else {}
+        size = self.window.track_size
+        geo: dict[int, tuple] = {}
+        for t in triplets:
+            kfs = tuple(f.index for f in t.frames)
+            corners = triplet_corners(tracker, kfs, t.depth, size) if size[0] else None
+            rot = bundle_rotations(poses, kfs)
+            geo[t.id] = (corners, None if rot is None else rot.to(self.device))
+        return geo
+
+    def _learned_objective(self, batch: list[Triplet], geo: dict[int, tuple]) -> torch.Tensor:
+        """The learned path's loss on a batch (differentiable in the IntrinsicNet and the pose decoder): photometric
+        (min-reprojection, auto-mask, SSIM + L1; the depth is frozen, so its smoothness term is a constant and left
+        out) + corner_weight x the corners' Huber reprojection + pose_pull_weight x the squared rotation gap (deg)
+        to the bundle."""
+        cfg = self.config
+        frames, depth, ident = self._stack(batch)
+        T_prev, T_next, motion = self._net_poses(batch)     # through the decoder: the pose net learns
+        K = self._learned(len(batch))
+        loss = photometric_loss(frames, depth, T_prev, T_next, K, ident)
+        corner_terms, pull_terms = [], []
+        for j, t in enumerate(batch):
+            corners, rot = geo[t.id]
+            if corners is not None:
+                corner_terms += [corner_reprojection(corners[0], T_prev[j], K[0]),
+                                 corner_reprojection(corners[1], T_next[j], K[0])]
+            if rot is not None:
+                pull_terms.append((torch.rad2deg(motion[j, :, :3] - rot) ** 2).sum())
+        if corner_terms:
+            loss = loss + cfg.corner_weight * torch.stack(corner_terms).mean()
+        if pull_terms:
+            loss = loss + cfg.pose_pull_weight * torch.stack(pull_terms).mean()
+        return loss
+
+    @torch.no_grad()
+    def learned_loss(self, triplets: list[Triplet] | None = None) -> float:
+        """The learned path's objective (_learned_objective) at the nets' current state, over `triplets` (default:
+        the buffer's training triplets), without a step: how well the nets fit the buffer."""
+        with self._lock:
+            triplets = list(triplets if triplets is not None else self.buffer.train())
+        if not triplets:
+            return float("nan")
+        self._fill_caches(triplets)
+        return float(self._learned_objective(triplets, self._geometry(triplets)))
+
+    @torch.no_grad()
+    def learned_photometric_loss(self, triplets: list[Triplet]) -> float:
+        """Monodepth2's photometric loss of the nets as they stand (the IntrinsicNet's K, the pose net's motion) on
+        `triplets`, e.g. held-out ones never trained on."""
+        self._fill_caches(triplets)
+        frames, depth, ident = self._stack(triplets)
+        T_prev, T_next, _ = self._net_poses(triplets)
+        return float(photometric_loss(frames, depth, T_prev, T_next, self._learned(len(triplets)), ident))
+
+    def _net_poses(self, batch: list[Triplet]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The pose decoder's motion of each triplet -> T_prev_cur (B, 4, 4), T_next_cur (B, 4, 4) and the motion
+        rows (B, 2, 6) [T_cur_prev, T_next_cur] as (axis-angle, translation)."""
+        motion = _motion_rows(*self._net_motion(batch))
+        T_prev, T_next, _ = self._poses(batch, motion)
+        return T_prev, T_next, motion
 
     def _tracked(self, triplets: list[Triplet]) -> list[Triplet]:
         """The triplets with bundle tracks, tracking each once at first use (PnP start at the current estimate)."""
@@ -963,6 +1110,12 @@ def narrow_axes(cam: PinholeCamera, min_fov_deg: float) -> tuple[str, ...]:
 
 def _fmt_cam(cam: Camera) -> str:
     return f"fx {cam.fx:.2f} fy {cam.fy:.2f} cx {cam.cx:.2f} cy {cam.cy:.2f}"
+
+
+def _motion_rows(aa: torch.Tensor, tr: torch.Tensor) -> torch.Tensor:
+    """The decoder's (2B, 3) axis-angle and translation, rows [:B] (prev, cur), [B:] (cur, next) -> (B, 2, 6)."""
+    n = len(aa) // 2
+    return torch.stack([torch.cat([aa[:n], tr[:n]], 1), torch.cat([aa[n:], tr[n:]], 1)], 1)
 
 
 def _rotvec(T: torch.Tensor) -> torch.Tensor:

@@ -63,6 +63,7 @@ class HoldReason(str, Enum):
     AB_FAILED = "ab_failed"
     DIVERGED = "diverged"
     NO_EVIDENCE = "no_evidence"       # the estimator produced nothing (too few tracks, a failed solve)
+    DISAGREEMENT = "disagreement"     # the learned and the geometric K disagree beyond their combined sigma
 
 
 @dataclass(frozen=True)

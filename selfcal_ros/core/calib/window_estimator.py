@@ -122,6 +122,11 @@ class WindowEstimator:
             self.bundle.camera = camera.pinhole.scaled(b.width, b.height)
             self.bundle.kind = self._kind(camera)
 
+    @property
+    def track_size(self) -> tuple[int, int]:
+        """(h, w) of the tracking images, (0, 0) before the first round."""
+        return self._track_size
+
     def push(self, kf: Keyframe) -> None:
         """A new keyframe (needs kf.grey at the tracking size); tracked at the next round, on the worker."""
         self._pending.append(kf)
