@@ -229,3 +229,29 @@ def test_a_pose_net_with_a_flipped_yaw_sign_is_caught_by_the_disagreement_rule(t
     assert all(abs(g["learned"]["fx"] / truth_fx - 1) > 0.1 for g in held)   # the learned focal ran off
     assert r["net_steps"] > 0 and all(g["learned"] is not None for g in r["gate"][-5:])
     _never_worse(r)
+
+
+def test_online_adaptation_on_real_kitti_frames_lowers_the_held_out_photometric_loss(kitti_drive):
+    """The 78 shared real KITTI frames (a straight road, 1242x375) from their true K: six default rounds. The
+    window's rotation does not excite K, so the IntrinsicNet holds it, and the pose net adapts to the real motion.
+    On the held-out triplets (never trained on) the nets' photometric loss falls: measured 0.0841 -> 0.0800
+    (-4.9 %) in six rounds; nothing is published."""
+    from selfcal_ros.data.kitti import load_drive, load_image
+    from selfcal_ros.loading import calibrator_from_params
+    from selfcal_ros.params import defaults
+
+    drive = load_drive(kitti_drive)
+    K = drive.K
+    nominal = PinholeCamera(drive.width, drive.height, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+    cal = calibrator_from_params({**defaults(), "device": "cpu"}, nominal)
+    for path, stamp in zip(drive.image_paths, drive.stamps_ns):
+        cal.add_frame(stamp * 1e-9, load_image(path))
+    held = cal.buffer.held_out(100)
+    assert len(held) >= 3 and not set(map(id, held)) & set(map(id, cal.buffer.train()))
+    before = cal.learned_photometric_loss(held)
+    rounds = [cal.run_round() for _ in range(6)]
+    after = cal.learned_photometric_loss(held)
+    assert after < 0.975 * before, (before, after)
+    assert cal.net_steps == 6 * cal.config.learn_steps
+    assert all(not r.accepted for r in rounds) and cal.published == nominal
+    assert rounds[-1].learned.camera.fx == pytest.approx(K[0, 0], rel=1e-5)   # not excited: K held

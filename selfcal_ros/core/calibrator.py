@@ -726,9 +726,9 @@ class OnlineCalibrator:
                           f"state rolled back, {_fmt_cam(self.published)} kept", stamp, event=True,
                           code=HoldReason.DIVERGED)
 
-    def _hold(self, reason: str, stamp: float, event: bool = False, code: HoldReason = HoldReason.NO_EVIDENCE
-              ) -> Estimate:
-        """A round that produced no estimate: the published K stays, with the reason."""
+    def _hold(self, reason: str, stamp: float, event: bool = False, code: HoldReason = HoldReason.NO_EVIDENCE,
+              learned: LearnedEstimate | None = None) -> Estimate:
+        """A round that produced no estimate: the published K stays, with the reason (and the learned path's K)."""
         with self._lock:
             self.rounds += 1
             published = self.published
@@ -737,7 +737,7 @@ class OnlineCalibrator:
             none = {n: False for n in self.param_names}
             decision = GateDecision(False, reason, 0.0, published, published, none, code=code)
             return Estimate(self.rounds, stamp, published, published, float("nan"), None, None, {}, none,
-                            decision, published)
+                            decision, published, learned)
 
     def run_round(self) -> Estimate:
         """steps_per_round fine-tuning steps, then the gate. Raises RuntimeError when not ready()."""
@@ -778,17 +778,16 @@ class OnlineCalibrator:
         free = tuple(n for n in PARAM_NAMES if n not in self.held_axes)
         ev = self.window.run_round(published, depth_fn, free)
         self.steps += cfg.steps_per_round
+        # The nets adapt to the camera's own video whether or not this window observes K (a straight road too).
+        learned = self._learn_round(stamp, size) if cfg.learn_online else None
+        if isinstance(learned, Estimate):
+            return learned
         if isinstance(ev, NoEvidence):
             return self._hold(f"hold: {ev.reason}; {_fmt_cam(published)} kept", stamp,
-                              code=HoldReason.DIVERGED if ev.diverged else HoldReason.NO_EVIDENCE)
+                              code=HoldReason.DIVERGED if ev.diverged else HoldReason.NO_EVIDENCE, learned=learned)
         # A solve that ran off (implausible focal) is no warm start for the next round.
         if abs(ev.candidate.fx / self.nominal.scaled(*size).fx - 1) > cfg.gate.max_deviation:
             self.window.restart_from(published)
-        learned = None
-        if cfg.learn_online:
-            learned = self._learn_round(stamp, size)
-            if isinstance(learned, Estimate):
-                return learned
         rates = {"yaw": ev.excitation["yaw_rate"], "pitch": ev.excitation["pitch_rate"]}
         decision = self.gate.decide(ev.candidate, published, rates, self.window.held_out_cost,
                                     observed=ev.observed, sigma_px=ev.sigma_px, why=ev.why)
@@ -802,6 +801,8 @@ class OnlineCalibrator:
         if cfg.refine_distortion:    # px at the image rim: the candidate lens against the published one, and the
             excitation["lens_shift_px"] = published.shape_distance_px(ev.candidate)   # spread over the stable rounds
             excitation["lens_spread_px"] = self.gate.shape_spread_px()
+        if decision.accepted and learned is not None:
+            self._anchor_learning(decision.camera)
         with self._lock:
             if decision.accepted and self.image_size == size:
                 self.published = decision.camera
@@ -809,6 +810,16 @@ class OnlineCalibrator:
             return Estimate(self.rounds, stamp, ev.candidate, ev.candidate, ev.result.rms_px,
                             decision.loss_published, decision.loss_candidate, excitation, ev.observed, decision,
                             self.published, learned)
+
+    def _anchor_learning(self, camera: Camera) -> None:
+        """The learned path restarts its K from a newly published one (and its history, so the next 3 rounds are
+        not cross-checked). Why: a gradient-stepped K lags a solver by tens of rounds (bench/results/learned.json),
+        and a pose net trained meanwhile against a stale K learns rotations that fit the stale K (rotation and
+        focal trade); from the published K, the learned path's drift away from it is what it says."""
+        self.intrinsics.set_camera(camera.pinhole.scaled(self.config.net_width, self.config.net_height))
+        for p in self.intrinsics.raw.values():
+            self.optimizer.state.pop(p, None)
+        self._learned_fx.clear()
 
     def _cross_check(self, decision: GateDecision, learned: LearnedEstimate, sigma_fx_px: float,
                      published: Camera) -> GateDecision:
@@ -840,6 +851,11 @@ class OnlineCalibrator:
             return None
         self._fill_caches(train)
         geo = self._geometry(train)
+        # K learns only what the window's rotation excites (on a straight road the photometric loss also falls by
+        # drifting an unobserved focal: measured, the shared KITTI 78 frames from the true K, fx -8.4 % in 6 rounds);
+        # the pose net adapts either way.
+        excited = self.window.excited
+        self.intrinsics.set_frozen(n for n in PARAM_NAMES if n not in excited or n in self.held_axes)
         snapshot = self._snapshot()
         losses, batch = [], []
         for _ in range(cfg.learn_steps):
@@ -850,7 +866,7 @@ class OnlineCalibrator:
             loss.backward()
             self.optimizer.step()
             losses.append(loss.detach())
-        params = torch.cat([p.detach().reshape(-1) for p in self.intrinsics.trainable_parameters()])
+        params = torch.stack([p.detach() for p in self.intrinsics.raw.values()])
         checked = torch.cat([torch.stack(losses), params]).cpu()     # the round's one host sync
         if not bool(torch.isfinite(checked).all()):
             return self._diverged(snapshot, cfg.learn_steps - 1, batch, stamp)
@@ -867,9 +883,11 @@ class OnlineCalibrator:
 
     def _geometry(self, triplets: list[Triplet]) -> dict[int, tuple]:
         """triplet id -> (its corners tracked into both sources or None, the bundle's (2, 3) rotations or None),
-        from the window as the last round left it."""
+        from the window as the last round left it. The rotations only once the window solves the focal: before
+        that its poses sit at the published focal, and rotation trades with the focal (flow ~ f x angle), so a
+        pull toward them held the learned focal at a 15 % wrong nominal (measured, turns seed 0)."""
         tracker, bundle = self.window.tracker, self.window.bundle
-        poses = bundle.poses if bundle is not None else {}
+        poses = bundle.poses if bundle is not None and "fx" in self.window.excited else {}
         size = self.window.track_size
         geo: dict[int, tuple] = {}
         for t in triplets:
@@ -896,7 +914,9 @@ class OnlineCalibrator:
                 corner_terms += [corner_reprojection(corners[0], T_prev[j], K[0]),
                                  corner_reprojection(corners[1], T_next[j], K[0])]
             if rot is not None:
-                pull_terms.append((torch.rad2deg(motion[j, :, :3] - rot) ** 2).sum())
+                # robust: a bundle pose can be off by a degree where the window restarted
+                pull_terms.append(torch.nn.functional.huber_loss(torch.rad2deg(motion[j, :, :3]), torch.rad2deg(rot),
+                                                                 delta=0.5, reduction="sum"))
         if corner_terms:
             loss = loss + cfg.corner_weight * torch.stack(corner_terms).mean()
         if pull_terms:

@@ -127,6 +127,11 @@ class WindowEstimator:
         """(h, w) of the tracking images, (0, 0) before the first round."""
         return self._track_size
 
+    @property
+    def excited(self) -> frozenset[str]:
+        """The parameters the last round's window rotation excited (solved for, not pinned)."""
+        return frozenset(self._solvable)
+
     def push(self, kf: Keyframe) -> None:
         """A new keyframe (needs kf.grey at the tracking size); tracked at the next round, on the worker."""
         self._pending.append(kf)
