@@ -113,9 +113,12 @@ def feed(node) -> None:
     def send(pub, msg, n: int = 3):
         for _ in range(n):
             pub.publish(msg)
-            time.sleep(0.05)
+            time.sleep(0.1 if n > 3 else 0.05)
 
-    send(info_pub, info_msg(640, 192, float("nan"), 400.0, 320.0, 96.0))
+    # The publisher can see the subscription before the node has matched the publisher (discovery is not
+    # symmetric): under load the first sends were lost (the suite at 244690f), so the NaN nominal goes out
+    # over a second.
+    send(info_pub, info_msg(640, 192, float("nan"), 400.0, 320.0, 96.0), 10)
     send(info_pub, info_msg(640, 192, 400.0, 400.0, 320.0, 96.0))
     time.sleep(0.5)
     send(img_pub, image(640, 192, 1.0, "yuv422"))

@@ -255,3 +255,34 @@ def test_online_adaptation_on_real_kitti_frames_lowers_the_held_out_photometric_
     assert cal.net_steps == 6 * cal.config.learn_steps
     assert all(not r.accepted for r in rounds) and cal.published == nominal
     assert rounds[-1].learned.camera.fx == pytest.approx(K[0, 0], rel=1e-5)   # not excited: K held
+
+
+def test_device_auto_is_cuda_when_present_and_cpu_otherwise():
+    from selfcal_ros.errors import UserError
+    from selfcal_ros.loading import resolve_device
+
+    assert resolve_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")
+    assert resolve_device("cpu").type == "cpu"
+    if not torch.cuda.is_available():
+        with pytest.raises(UserError, match="no CUDA device"):
+            resolve_device("cuda")
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device on this machine (CI has none)")
+def test_the_learned_path_steps_on_cuda():
+    """The worker's device: a default calibrator on cuda takes its learned steps there (nets and K on the GPU)."""
+    from selfcal_ros.data.synthetic import generate
+    from selfcal_ros.loading import calibrator_from_params
+    from selfcal_ros.params import defaults
+
+    seq = generate("turns", 16, 4, 640, 192, nominal_error=0.15)
+    K = seq.K_nominal
+    cal = calibrator_from_params({**defaults(), "device": "cuda"},
+                                 PinholeCamera(640, 192, K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+    for i, image in enumerate(seq.images):
+        cal.add_frame(0.1 * i, image)
+    for _ in range(2):
+        cal.run_round()
+    assert cal.net_steps > 0
+    assert cal.intrinsics.raw["fx"].device.type == "cuda"
+    assert next(cal.decoder.parameters()).device.type == "cuda"

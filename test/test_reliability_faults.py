@@ -150,11 +150,15 @@ for i, im in enumerate(seq.images):
     cal.add_frame(0.1 * i, im)
 out = []
 for _ in range(2):
+    if not cal.ready():     # nan_depth: the learned path discarded the training triplets
+        out.append({"ready": False, "buffer": len(cal.buffer), "train": len(cal.buffer.train())})
+        continue
     before = cal.intrinsics.values().detach().clone()
     est = cal.run_round()
     after = cal.intrinsics.values().detach()
     out.append({"accepted": est.accepted, "reason": est.reason, "published": cal.published.as_dict(),
-                "restored": bool(torch.equal(after, before)), "finite": bool(torch.isfinite(after).all())})
+                "restored": bool(torch.equal(after, before)), "finite": bool(torch.isfinite(after).all()),
+                "events": cal.pop_events(), "buffer": len(cal.buffer), "net_steps": cal.net_steps})
 print(json.dumps(out))
 """
 
@@ -180,10 +184,15 @@ def test_diverging_round_rolls_back_and_keeps_k():
 
 
 def test_nan_depth_does_not_crash_and_keeps_k():
-    """A depth backend that returns NaN (a broken ONNX export, fp16 overflow): no crash, nothing accepted, K and
-    the learning state stay finite."""
-    for r in _diverge("nan_depth"):
-        assert not r["accepted"] and r["finite"] and r["published"] == NOMINAL_K, r
+    """A depth backend that returns NaN (a broken ONNX export, fp16 overflow), under the default (window)
+    estimator: no crash, nothing accepted, K and the learning state stay finite. The learned path's discard runs:
+    the first round drops every training triplet (their depth is NaN) with one event, and no net takes a step."""
+    first, second = _diverge("nan_depth")
+    assert not first["accepted"] and first["finite"] and first["published"] == NOMINAL_K, first
+    assert first["net_steps"] == 0, first
+    assert any("non-finite depth discarded" in e for e in first["events"]), first["events"]
+    # the discarded triplets left the buffer: no round runs on them again until new keyframes come
+    assert second == {"ready": False, "buffer": second["buffer"], "train": 0}, second
 
 
 def test_node_reports_a_diverged_round_and_publishes_nothing(ros_ctx, tiny_model, frames, tmp_path,  # noqa: F811

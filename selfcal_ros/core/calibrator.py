@@ -850,6 +850,9 @@ class OnlineCalibrator:
         if not train:
             return None
         self._fill_caches(train)
+        train = self._drop_nonfinite_depth(train)
+        if not train:
+            return None
         geo = self._geometry(train)
         # K learns only what the window's rotation excites (on a straight road the photometric loss also falls by
         # drifting an unobserved focal: measured, the shared KITTI 78 frames from the true K, fx -8.4 % in 6 rounds);
@@ -880,6 +883,20 @@ class OnlineCalibrator:
         sigma, settled = learned_sigma([v["fx"] for v in self._learned_fx], cfg.learned_sigma_floor)
         return LearnedEstimate(camera, sigma, settled, self._learned_steps, float(checked[0]),
                                float(checked[len(losses) - 1]))
+
+    def _drop_nonfinite_depth(self, triplets: list[Triplet]) -> list[Triplet]:
+        """The triplets whose frozen depth is finite; the others leave the buffer, with an event. Checked once per
+        triplet. Why: a NaN depth makes a NaN sampling grid, and grid_sample's backward has crashed the process on
+        one (a failing depth backend: a broken ONNX export, fp16 overflow)."""
+        for t in triplets:
+            if "depth_ok" not in t.cache:
+                t.cache["depth_ok"] = bool(torch.isfinite(t.depth).all())
+        bad = [t for t in triplets if not t.cache["depth_ok"]]
+        if bad:
+            with self._lock:
+                self.buffer.discard(bad)
+                self._events.append(f"{len(bad)} triplet(s) with a non-finite depth discarded before learning")
+        return [t for t in triplets if t.cache["depth_ok"]]
 
     def _geometry(self, triplets: list[Triplet]) -> dict[int, tuple]:
         """triplet id -> (its corners tracked into both sources or None, the bundle's (2, 3) rotations or None),
