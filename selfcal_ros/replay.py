@@ -67,11 +67,12 @@ def replay(bag: str | Path, params: dict[str, Any], log: Callable[[str], None] |
     """Run the calibrator over `bag` with node parameters `params` -> report dict (DESIGN.md §3 schema)."""
     import torch
 
-    from selfcal_ros.data.bags import INFO_TOPIC, TRUTH_TOPIC, read_camera_info, read_frames
+    from selfcal_ros.data.bags import INFO_TOPIC, TRUTH_TOPIC, bag_damage, read_camera_info, read_frames
     from selfcal_ros.loading import calibrator_from_params
 
     t_start = time.perf_counter()
     torch.manual_seed(int(params.get("seed", 0)))
+    damage = bag_damage(bag)        # a bag cut mid-file: replayed as far as it is readable, said once
     info = read_camera_info(bag, INFO_TOPIC)
     if info is None:
         raise UserError(f"{bag} has no {INFO_TOPIC}: a replay needs the nominal calibration to start from")
@@ -140,7 +141,7 @@ def replay(bag: str | Path, params: dict[str, Any], log: Callable[[str], None] |
             "final": final.as_dict() if final else None,
             "error": _error(final, truth_img) if (final and truth_img) else None,
             "initial_error": _error(initial, truth_img) if truth_img else None,
-            "published": published, "gate": gate, "events": events,
+            "published": published, "gate": gate, "events": events, "damage": damage,
             "camera_model": camera_model,
             "nominal_fit_rms_px": getattr(nominal, "fit_rms_px", None),   # equidistant -> model conversion
             "equidistant": _equidistant(final),

@@ -136,9 +136,10 @@ def test_bad_bags_give_one_clear_user_error(tmp_path):
         list(bags.read_frames(good, "/nope"))
     with pytest.raises(UserError, match="not images"):
         list(bags.read_frames(good, bags.INFO_TOPIC))
-    # Truncated storage file, garbage storage file, garbage metadata.
+    # A storage file cut before its first complete message, garbage storage file, garbage metadata. (A file cut
+    # later is read as far as it goes: test_a_bag_cut_mid_chunk_...)
     data = (good / "good.mcap").read_bytes()
-    for name, content in (("trunc", data[: len(data) // 2]), ("garbage", b"\x00" * 500)):
+    for name, content in (("trunc", data[:40]), ("garbage", b"\x00" * 500)):
         d = tmp_path / name
         d.mkdir()
         (d / "x.mcap").write_bytes(content)
@@ -156,8 +157,70 @@ def test_bad_bags_give_one_clear_user_error(tmp_path):
 def test_cli_reports_corrupt_bag_in_one_line(tmp_path):
     good = _good_bag(tmp_path)
     mcap = good / "good.mcap"
-    mcap.write_bytes(mcap.read_bytes()[:-200])                 # cut the summary off the end
+    mcap.write_bytes(b"\x89MCAP0\r\n" + b"\x00" * 300)             # a header, then nothing readable
     for args in (("play", str(good)), ("play", str(tmp_path / "missing")), ("play", str(good), "--rate", "0")):
         r = run_cli(*args)
         assert r.returncode == 2, (args, r.stderr)
         assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def _cut_mid_chunk(bag: Path) -> tuple[int, int]:
+    """Cut the bag's .mcap in the middle of its chunk number len // 2, as a power loss would (summary, footer and
+    the rest gone) -> (image messages in the chunks before the cut, image messages recorded)."""
+    import io
+
+    from mcap.exceptions import EndOfFile
+    from mcap.reader import make_reader
+    from mcap.records import Message
+    from mcap.stream_reader import StreamReader
+
+    mcap = next(bag.glob("*.mcap"))
+    with open(mcap, "rb") as f:
+        summary = make_reader(f).get_summary()
+    chunks = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+    image_channel = next(i for i, c in summary.channels.items() if c.topic == bags.IMAGE_TOPIC)
+    cut = chunks[len(chunks) // 2]
+    data = mcap.read_bytes()
+    # the image messages of the chunks before the cut chunk: mcap's stream reader over the file up to it
+    records = StreamReader(io.BytesIO(data[: cut.chunk_start_offset]), emit_chunks=False).records
+    before = 0
+    try:
+        for rec in records:
+            before += isinstance(rec, Message) and rec.channel_id == image_channel
+    except EndOfFile:
+        pass
+    mcap.write_bytes(data[: cut.chunk_start_offset + cut.chunk_length // 2])
+    return before, summary.statistics.channel_message_counts[image_channel]
+
+
+def test_a_bag_cut_mid_chunk_is_read_up_to_the_cut_with_one_warning(tmp_path):
+    """An mcap cut mid-chunk (a power loss while recording): rosbags refuses it whole ("File end magic is
+    invalid"); read_frames gives the frames of the complete chunks, the first ones of the intact bag; bag_damage
+    says how many were lost against metadata.yaml; `selfcal replay` runs on it and warns once."""
+    import json
+
+    from selfcal_ros.data.synthetic import generate, write_bag
+
+    seq = generate("turns", 40, 0, 320, 96, nominal_error=0.1)
+    intact = write_bag(seq, tmp_path / "intact.mcap")
+    frames = [f.image for f in bags.read_frames(intact)]
+    cut = write_bag(seq, tmp_path / "cut.mcap")
+    before, recorded = _cut_mid_chunk(cut)
+    assert recorded == 40 and 0 < before < 40
+    with pytest.raises(Exception, match="magic"):
+        from rosbags.rosbag2 import Reader
+        Reader(cut).open()
+    got = list(bags.read_frames(cut))
+    assert len(got) == before
+    assert all(np.array_equal(g.image, f) for g, f in zip(got, frames))
+    assert bags.read_camera_info(cut) is not None            # written first: before the cut
+    note = bags.bag_damage(cut)
+    assert note is not None and f"read {before} {bags.IMAGE_TOPIC} messages" in note
+    assert f"{40 - before} of 40 lost" in note, note
+    assert bags.bag_damage(intact) is None
+    out = run_cli("replay", str(cut), "--report", str(tmp_path / "r.json"), "-q", "--device", "cpu")
+    assert out.returncode == 0, out.stderr[-2000:]
+    warnings = [line for line in out.stderr.splitlines() if line.startswith("warning: ")]
+    assert len(warnings) == 1 and f"{40 - before} of 40 lost" in warnings[0], out.stderr
+    r = json.loads((tmp_path / "r.json").read_text())
+    assert r["frames"] == before and r["damage"] == warnings[0][len("warning: "):]

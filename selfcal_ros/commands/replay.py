@@ -35,6 +35,8 @@ def run(args: argparse.Namespace) -> int:
         params["camera_model"] = check_value("camera_model", args.camera_model)
     log = None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
     report = replay(args.bag, params, log=log)
+    if report["damage"]:
+        print(f"warning: {report['damage']}", file=sys.stderr, flush=True)
     write_report(report, args.report)
     if args.plot:
         plot_report(report, args.plot)

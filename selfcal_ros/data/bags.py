@@ -17,6 +17,7 @@ from typing import Any, Iterable, Iterator
 import cv2
 import numpy as np
 
+from selfcal_ros.data.mcap_recovery import RecoveredMcap, damage_note, mcap_file
 from selfcal_ros.errors import UserError
 
 IMAGE_TOPIC = "/camera/image_raw"
@@ -143,7 +144,9 @@ def open_bag(path: str | Path) -> Iterator[Any]:
     except UserError:
         raise
     except Exception as e:  # rosbags raises many types for corrupt input (ReaderError, struct, yaml, sqlite...)
-        raise UserError(f"cannot read bag {p}: {type(e).__name__}: {e}".splitlines()[0]) from None
+        reader = _recovered(p)
+        if reader is None:
+            raise UserError(f"cannot read bag {p}: {type(e).__name__}: {e}".splitlines()[0]) from None
     try:
         yield reader
     finally:
@@ -151,6 +154,29 @@ def open_bag(path: str | Path) -> Iterator[Any]:
             reader.close()
         except Exception:
             pass
+
+
+def _recovered(path: Path) -> RecoveredMcap | None:
+    """The readable part of a cut mcap bag (mcap_recovery), or None when it is no mcap or nothing is readable."""
+    file = mcap_file(path)
+    if file is None:
+        return None
+    try:
+        return RecoveredMcap(file)
+    except Exception:
+        return None
+
+
+def bag_damage(path: str | Path, topic: str = IMAGE_TOPIC) -> str | None:
+    """One line saying that the bag was cut mid-file and how many `topic` messages were lost, or None for an
+    intact bag. For replay and play to warn once; reading such a bag otherwise goes on silently."""
+    with open_bag(path) as reader:
+        if isinstance(reader, RecoveredMcap):
+            topics = {c.topic for c in reader.connections}
+            if topic == IMAGE_TOPIC and topic not in topics and COMPRESSED_TOPIC in topics:
+                topic = COMPRESSED_TOPIC
+            return damage_note(Path(path), reader, topic)
+    return None
 
 
 def _iter_raw(reader: Any, connections: list, path: str | Path) -> Iterator[tuple[Any, int, bytes]]:

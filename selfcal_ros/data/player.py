@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from selfcal_ros.data.bags import bag_topics, read_messages
+from selfcal_ros.data.bags import bag_damage, bag_topics, read_messages
 from selfcal_ros.errors import UserError
 
 _SLEEP_SLICE_S = 0.05          # sleep in slices so Ctrl-C and shutdown are noticed quickly
@@ -86,6 +86,9 @@ def play(bag: str | Path, opts: PlayOptions, node_name: str = "selfcal_player") 
             pubs[topic] = node.create_publisher(cls, topic, qos)
         if opts.wait_subscribers > 0:
             _wait_for_subscribers(pubs, opts)
+        damage = bag_damage(bag)
+        if damage:
+            print(f"warning: {damage}", file=sys.stderr, flush=True)
         print(f"playing {len(pubs)} topic(s) from {bag} at rate {opts.rate:g}{' (loop)' if opts.loop else ''}",
               file=sys.stderr, flush=True)
         while True:
