@@ -2,8 +2,8 @@
 SIGKILL / SIGTERM in the middle of a save, and a restart after each.
 
 The thread-fault test runs the node in-process with its executor spinning (so the watchdog timer is real); the
-kill-during-save test kills writer processes hundreds of times; the live test does worker faults, SIGKILL and
-SIGTERM against a real node process."""
+kill-during-save test kills a writer process at each fail point of a save (injected in that process, no race);
+the live test does worker faults, SIGKILL and SIGTERM against a real node process."""
 from __future__ import annotations
 
 import json
@@ -230,56 +230,49 @@ def test_node_reports_a_diverged_round_and_publishes_nothing(ros_ctx, tiny_model
 
 
 WRITER = r"""
-import json, os, random, signal, sys, time
+import os, signal, sys
 from pathlib import Path
 from selfcal_ros.core.camera import PinholeCamera
 
-path, rounds = Path(sys.argv[1]), int(sys.argv[2])
-random.seed(0)
-expected = None                       # fx of the file on disk before this round
-for r in range(rounds):
-    base = 1000.0 * (r + 1)
-    rd, wr = os.pipe()
-    pid = os.fork()
-    if pid == 0:                      # child: write calibrations as fast as it can, report each completed one
-        os.close(rd)
-        i = 0
-        while True:
-            PinholeCamera(640, 192, base + i, base + i, 320.0, 96.0).save_yaml(path)
-            os.write(wr, f"{i}\n".encode())
-            i += 1
-    os.close(wr)
-    time.sleep(random.uniform(0.005, 0.05))
-    sig = signal.SIGKILL if r % 2 == 0 else signal.SIGTERM
-    os.kill(pid, sig)
-    os.waitpid(pid, 0)
-    done = [int(x) for x in os.read(rd, 1 << 20).split()]
-    os.close(rd)
-    last = done[-1] if done else -1
-    try:
-        fx = PinholeCamera.load_yaml(path).fx
-    except Exception as e:
-        fx = repr(e)
-    ok_values = {base + last, base + last + 1} | ({expected} if last < 0 else set())
-    print(json.dumps({"round": r, "signal": int(sig), "completed": last + 1, "fx": fx, "ok": fx in ok_values,
-                      "tmp_left": len(list(path.parent.glob(f".{path.name}.*.tmp")))}), flush=True)
-    expected = fx
+path, point, sig = Path(sys.argv[1]), sys.argv[2], int(sys.argv[3])
+real_fsync, real_replace = os.fsync, os.replace
+calls = {"fsync": 0}
+
+def die():
+    os.kill(os.getpid(), sig)         # the signal arrives here, at this exact point of the save
+    os._exit(99)                      # not reached: the signal ends the process first
+
+def fsync(fd):                        # 1st call: the temp file's data; 2nd: the folder, after the rename
+    calls["fsync"] += 1
+    if point == "before_fsync" and calls["fsync"] == 1 or point == "after_rename" and calls["fsync"] == 2:
+        die()
+    real_fsync(fd)
+
+def replace(src, dst):
+    if point == "before_rename":
+        die()
+    real_replace(src, dst)
+
+os.fsync, os.replace = fsync, replace
+PinholeCamera(640, 192, 2000.0, 2000.0, 320.0, 96.0).save_yaml(path)
 """
 
 
-def test_sigkill_or_sigterm_during_saves_leaves_old_or_new_file(tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM], ids=["SIGKILL", "SIGTERM"])
+@pytest.mark.parametrize("point, new", [("before_fsync", False), ("before_rename", False), ("after_rename", True)])
+def test_a_kill_at_each_point_of_a_save_leaves_the_old_or_the_new_file(tmp_path, point, new, sig):
+    """A writer killed at a fail point of atomic_write_bytes (injected in its own process: the temp file written
+    but not synced, synced but not renamed, renamed but the folder not synced): the file on disk is the old
+    calibration before the rename and the new one after, never a partial one; a temp file is left only before the
+    rename, and the node's start-up removes it (RELIABILITY row 17)."""
     path = tmp_path / "cal.yaml"
     PinholeCamera(640, 192, 500.0, 500.0, 320.0, 96.0).save_yaml(path)
-    out = subprocess.run([sys.executable, "-c", WRITER, str(path), "60"], capture_output=True, text=True,
-                         timeout=120, cwd=REPO)
-    assert out.returncode == 0, out.stderr[-2000:]
-    rounds = [json.loads(x) for x in out.stdout.splitlines()]
-    assert len(rounds) == 60
-    bad = [r for r in rounds if not r["ok"]]
-    assert not bad, bad[:5]                                   # always the old or the new calibration
-    assert sum(r["completed"] > 0 for r in rounds) > 30       # the kills landed in a stream of saves ...
-    assert rounds[-1]["tmp_left"] >= 5                        # ... many inside one (its temp file left behind)
-    assert {r["signal"] for r in rounds} == {int(signal.SIGKILL), int(signal.SIGTERM)}
+    out = subprocess.run([sys.executable, "-c", WRITER, str(path), point, str(int(sig))], capture_output=True,
+                         text=True, timeout=60, cwd=REPO)
+    assert out.returncode == -int(sig), (out.returncode, out.stderr[-2000:])    # it died by the signal, there
+    assert PinholeCamera.load_yaml(path).fx == (2000.0 if new else 500.0)
+    left = list(tmp_path.glob(f".{path.name}.*.tmp"))
+    assert len(left) == (0 if new else 1), left
 
 
 def _record(out: Path) -> dict:
