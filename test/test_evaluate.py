@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from selfcal_ros.assets_path import default_model_path
 from selfcal_ros.evaluate.metrics import (DepthMetricAccumulator, eigen_image_metrics, garg_crop_mask,
                                           intrinsics_error)
 from selfcal_ros.evaluate.report import format_table
@@ -89,7 +90,16 @@ def test_evaluate_cli_writes_table_and_json(tmp_path, tiny_checkpoint):
     assert "AbsRel" in r.stdout and "fx %" in r.stdout
     result = json.loads(out.read_text())
     assert result["depth"]["all"]["images"] == 3
-    assert 0 < result["depth"]["all"]["abs_rel"] < 5
+    tiny_abs_rel = result["depth"]["all"]["abs_rel"]
+    # The bundled model on the same frames: its depth is real (measured AbsRel 0.054, d<1.25 0.952; MODEL.md has
+    # 0.067 over 144 images), and the random tiny model must score clearly worse, so the metric sees the nets.
+    bundled = tmp_path / "bundled.json"
+    r = run_cli("evaluate", str(default_model_path()), "--motions", "turns", "--seeds", "1000", "--frames", "5",
+                "--gt-width", "256", "--gt-height", "128", "--json", str(bundled))
+    assert r.returncode == 0, r.stderr
+    good = json.loads(bundled.read_text())["depth"]["all"]
+    assert good["abs_rel"] < 0.1 and good["a1"] > 0.9, good
+    assert tiny_abs_rel > 2 * good["abs_rel"], (tiny_abs_rel, good)
     # The tiny model was built with a nominal K 10 % above the truth at 128x64: the report must see that.
     assert result["intrinsics"]["error"]["fx_pct"] == pytest.approx(10.0, abs=0.5)
     assert result["intrinsics"]["width"] == 256
