@@ -83,20 +83,30 @@ def test_compare_smoke_both_methods(tmp_path: Path) -> None:
     assert cm["ran"] and cm["produced_calibration"], cm.get("reason")
     assert all(math.isfinite(cm[k]) for k in ("fx", "fy", "cx", "cy", "reproj_px", "wall_s", "peak_rss_mb"))
     assert cm["registered"] >= 3 and cm["reproj_px"] > 0 and cm["peak_rss_mb"] > 10
-    assert abs(cm["error"]["fx_pct"]) < 25  # an easy sequence: well inside the 10 % start's neighbourhood
+    # an easy sequence from a 10 % wrong start: measured fx +3.7 % (10 frames); a collapsed run ends 40 % off
+    assert abs(cm["error"]["fx_pct"]) < 8
 
     sc = row["methods"]["selfcal"]
-    if replay_available() is None:  # replay exists: it must really have run and been scored
-        assert sc["ran"] and sc["returncode"] == 0, sc.get("reason")
-        assert sc["steps"] > 0 and sc["frames"] == 10
-        assert all(math.isfinite(sc["final"][k]) for k in ("fx", "fy", "cx", "cy"))
-        assert set(sc["error"]) == {"fx_pct", "fy_pct", "cx_px", "cy_px"}
-        assert sc["wall_s"] > 0 and sc["peak_rss_mb"] > 10
-    else:
-        assert not sc["ran"] and "replay" in sc["reason"]
+    assert replay_available() is None      # this package has `selfcal replay`: it must really have run, scored
+    assert sc["ran"] and sc["returncode"] == 0, sc.get("reason")
+    assert sc["steps"] > 0 and sc["frames"] == 10
+    assert all(math.isfinite(sc["final"][k]) for k in ("fx", "fy", "cx", "cy"))
+    assert set(sc["error"]) == {"fx_pct", "fy_pct", "cx_px", "cy_px"}
+    assert sc["wall_s"] > 0 and sc["peak_rss_mb"] > 10
 
     text = md.read_text()
     assert "selfcal vs COLMAP" in text and "synth-turns-s0-640x192" in text and "| colmap |" in text
+
+
+def test_run_selfcal_without_replay_says_why_and_runs_nothing(tmp_path: Path, monkeypatch) -> None:
+    """The harness's other branch (a tree without `selfcal replay`): no child is started, the row says why."""
+    import compare
+
+    monkeypatch.setattr(compare, "replay_available", lambda: "`selfcal replay` is not available yet")
+    monkeypatch.setattr(compare, "run_measured", lambda *a, **k: pytest.fail("no child may run"))
+    out = compare.run_selfcal(tmp_path / "b.mcap", None, tmp_path, {}, 10.0, [])
+    assert out == {"ran": False, "reason": "`selfcal replay` is not available yet", "produced_calibration": False,
+                   "error": None}
 
 
 def test_summary_and_report_from_a_results_document(tmp_path: Path) -> None:
