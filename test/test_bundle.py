@@ -160,8 +160,10 @@ def test_calibrator_bundle_estimator_on_rendered_turns():
     assert abs(pub.cx - truth.cx) < 2.0 and abs(pub.cy - truth.cy) < 4.0
 
 
-def fisheye_scene(truth, start, triplets: int = 10, depth_noise: float = 0.1, seed: int = 0) -> list[Tracks]:
-    """Corners seen by a fisheye `truth` camera from three poses per triplet (the true poses as the start)."""
+def fisheye_scene(truth, triplets: int = 10, depth_noise: float = 0.1, pose_noise_deg: float = 0.5,
+                  seed: int = 0) -> list[Tracks]:
+    """Corners seen by a fisheye `truth` camera from three poses per triplet. The adjustment starts from poses
+    off the truth by `pose_noise_deg` (about a random axis) and 5 % in translation, as a PnP start would be."""
     from selfcal_ros.core.bundle_fisheye import _project
     from selfcal_ros.core.fisheye_pose import unit_rays
 
@@ -184,7 +186,13 @@ def fisheye_scene(truth, start, triplets: int = 10, depth_noise: float = 0.1, se
             ts.append(t)
             qs.append(q)
         prior = np.log(rng_m[ok]) + rng.normal(0.0, depth_noise, int(ok.sum()))
-        out.append(Tracks(p[ok], np.stack([q[ok] for q in qs]), prior, np.stack(Rs), np.stack(ts), prior.copy()))
+        R0, t0 = [], []
+        for R, t in zip(Rs, ts):
+            axis = rng.normal(size=3)
+            dR = cv2.Rodrigues(axis / np.linalg.norm(axis) * np.radians(pose_noise_deg))[0]
+            R0.append(dR @ R)
+            t0.append(t * (1.0 + rng.normal(0.0, 0.05, 3)))
+        out.append(Tracks(p[ok], np.stack([q[ok] for q in qs]), prior, np.stack(R0), np.stack(t0), prior.copy()))
     return out
 
 
@@ -200,12 +208,12 @@ def test_fisheye_bundle_recovers_the_focal_length_and_principal_point(model):
     v = truth.as_dict()
     start = FisheyeCamera.from_dict(model, 640, 480, {**v, "fx": v["fx"] * 1.1, "fy": v["fy"] * 1.1,
                                                       "cx": v["cx"] + 5.0, "cy": v["cy"] - 3.0}, truth.fov_deg)
-    fit = bundle_adjust(fisheye_scene(truth, start, depth_noise=0.0), start, ("fx", "fy", "cx", "cy"),
+    fit = bundle_adjust(fisheye_scene(truth, depth_noise=0.0), start, ("fx", "fy", "cx", "cy"),
                         iterations=20).camera.as_dict()
     assert fit["fx"] / v["fx"] - 1 == pytest.approx(0.0, abs=1e-3)
     assert abs(fit["cx"] - v["cx"]) < 0.1 and abs(fit["cy"] - v["cy"]) < 0.1
     shape = truth.camera_model.shape_names
-    free = bundle_adjust(fisheye_scene(truth, start, depth_noise=0.0), start, ("fx", "fy", "cx", "cy") + shape,
+    free = bundle_adjust(fisheye_scene(truth, depth_noise=0.0), start, ("fx", "fy", "cx", "cy") + shape,
                          iterations=30).camera.as_dict()
     assert free["fx"] / v["fx"] - 1 == pytest.approx(0.0, abs=5e-3)
     assert all(abs(free[n] - v[n]) < 0.01 for n in shape), {n: free[n] - v[n] for n in shape}
