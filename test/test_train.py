@@ -157,9 +157,10 @@ def _train_from_15_percent_wrong(tmp_path, *flags: str, frames: int = 12) -> tup
 
 
 def test_fx_error_at_least_halves_from_a_15_percent_wrong_start(tmp_path):
-    """Self-supervised (no ground truth): the photometric training with K anchored to the bundle adjustment
-    (--bundle-every; the depth net's prediction as the prior). Measured: fx +15 % -> +2.1 % in 25 CPU steps
-    (~60 s). Without the anchor, the free pose net absorbs the focal error (15 % -> 13.5 % in 40 steps)."""
+    """Self-supervised (no ground truth): the photometric training with K anchored to the window bundle
+    adjustment (--bundle-every: the online geometric back-end over the clip's 30 frames at 320x96). Measured: fx
+    +15 % -> +4.5 % in 25 CPU steps (~19 s; the per-triplet bundle it replaced: +2.1 % in ~60 s). Without the
+    anchor, the free pose net absorbs the focal error (15 % -> 13.5 % in 40 steps)."""
     before, after, _ = _train_from_15_percent_wrong(tmp_path, "--bundle-every", "25", frames=30)
     assert after <= 0.5 * before, f"fx error {100 * before:.1f} % -> {100 * after:.1f} %"
 

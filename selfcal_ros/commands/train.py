@@ -49,8 +49,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     o.add_argument("--intrinsics-warmup", type=int, default=0,
                    help="hold K for the first N steps (while depth and pose are still random)")
     o.add_argument("--bundle-every", type=int, default=0,
-                   help="every N steps (and at the last) set K from a bundle adjustment of tracked corners with the "
-                        "depth net as prior, when its focal 1-sigma is under 2 %% (0: off; the photometric loss alone)")
+                   help="every N steps (and at the last) set K from the node's window bundle adjustment over the "
+                        "longest clip, the parameters it observes, when its focal 1-sigma is under 5 %% (0: off; the "
+                        "photometric loss alone)")
     o.add_argument("--lr-step", type=int, default=15, help="StepLR: epochs between 10x decays")
     o.add_argument("--flip", choices=("auto", "on", "off"), default="auto",
                    help="horizontal flip; auto: only with fixed intrinsics and a central cx (a flip moves cx)")

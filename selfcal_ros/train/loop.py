@@ -168,17 +168,17 @@ class Trainer:
                            model_path, history)
 
     def _anchor(self, log: TrainLog) -> None:
-        """K anchored to the bundle adjustment (train/bundle_anchor.py); every rank computes the same result."""
+        """K anchored to the window bundle adjustment (train/bundle_anchor.py); every rank computes the same result."""
         from selfcal_ros.train.bundle_anchor import bundle_anchor
 
         a = bundle_anchor(self.model, self.dataset)
         if a is None:
-            log.write(f"step {self.step}: bundle anchor skipped (fewer than 2 tracked triplets)")
+            log.write(f"step {self.step}: bundle anchor skipped (no clip of 3 frames)")
             return
-        sd = ", ".join(f"{k} {v:.4f}" for k, v in a.std.items())
-        log.write(f"step {self.step}: bundle anchor over {a.triplets} triplets: fx {a.camera.fx:.2f} "
-                    f"fy {a.camera.fy:.2f} cx {a.camera.cx:.2f} cy {a.camera.cy:.2f} (1-sigma {sd}) "
-                    + ("applied" if a.applied else "not applied: too uncertain"))
+        sd = ", ".join(f"{k} {v:.2f} px" for k, v in a.std.items())
+        log.write(f"step {self.step}: bundle anchor over {a.keyframes} frames: fx {a.camera.fx:.2f} "
+                  f"fy {a.camera.fy:.2f} cx {a.camera.cx:.2f} cy {a.camera.cy:.2f} (1-sigma {sd}) "
+                  + (f"applied to {', '.join(a.applied)}" if a.applied else f"not applied: {a.why}"))
 
     def _out_of_time(self, t0: float) -> bool:
         """Wall-time budget spent? Rank 0's clock decides for all, so every rank stops at the same step."""
