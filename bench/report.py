@@ -16,6 +16,8 @@ from typing import Any
 
 BENCH = Path(__file__).resolve().parent
 REPO = BENCH.parent
+sys.path.insert(0, str(BENCH))
+from freshness import mark  # noqa: E402
 OTHER_RESULTS = (  # (file, heading, what it measures, the command that makes it)
     ("core.json", "Core step timing and FLOP efficiency", "bench/bench_core.py"),
     ("train.json", "Training throughput", "bench/bench_train.py"),
@@ -61,6 +63,7 @@ def _pm(v: float | None, digits: int = 2) -> str:
 def compare_section(doc: dict[str, Any]) -> list[str]:
     meta = doc.get("meta", {})
     lines = ["## selfcal vs COLMAP: the same frames from the same wrong nominal K", "",
+             mark("bench/results/compare.json", doc), "",
              f"Nominal K = truth with each of fx, fy, cx, cy off by {100 * meta.get('nominal_error', 0.1):.0f} % "
              "(seeded signs, the bag's /camera/camera_info); errors are the final K minus the truth "
              "(/ground_truth/camera_info) at the bag's resolution: fx, fy in %, cx, cy in px. selfcal = "
@@ -176,7 +179,7 @@ def notes_section() -> list[str]:
 def generic_section(doc: Any, heading: str, source: str, command: str) -> list[str]:
     """Render an unknown results JSON: machine line, then lists of records as tables, nested dicts recursively,
     scalars as metric/value rows, embedded Markdown tables verbatim."""
-    lines = [f"## {heading}", "", f"From `{source}` (made by `{command}`)."]
+    lines = [f"## {heading}", "", mark(source, doc), "", f"From `{source}` (made by `{command}`)."]
     if not isinstance(doc, dict):
         return lines + ["", fmt(doc)]
     return lines + _render_dict(doc, depth=0)
@@ -277,7 +280,7 @@ def overview_section(results: Path, doc: dict[str, Any] | None) -> list[str]:
 
 def fisheye_section(doc: dict[str, Any]) -> list[str]:
     """bench/results/fisheye.json (bench/bench_fisheye.py): fisheye step time against pinhole, accuracy per model."""
-    out = ["## Fisheye camera models (UCM, EUCM, Double Sphere)", "",
+    out = ["## Fisheye camera models (UCM, EUCM, Double Sphere)", "", mark("bench/results/fisheye.json", doc), "",
            f"From `bench/results/fisheye.json`: `{doc.get('command', 'bench/bench_fisheye.py')}`"
            + (" (online section: `--only-online`)" if doc.get("online") else "") + ".", ""]
     k, full = doc.get("kstep_ms") or {}, doc.get("full_step_ms") or {}

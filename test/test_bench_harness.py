@@ -152,3 +152,36 @@ def test_budget_stops_handing_out_time() -> None:
     assert Budget(0).timeout(300) == 300            # 0 = unbounded
     assert Budget(100).timeout(300) <= 100
     assert Budget(5, floor_s=15).timeout(300) is None
+
+
+def test_benchmarks_md_shows_no_stale_result_as_current() -> None:
+    """Every bench/results/*.json has a freshness line in BENCHMARKS.md, and a line that says `current` is
+    current: git shows no change to selfcal_ros/ since the commit it was measured at (bench/freshness.py).
+    Regenerate with `python bench/report.py` after a code change; a stale result is then marked stale."""
+    import re
+
+    from freshness import MARK, status
+
+    lines = [line for line in (REPO / "BENCHMARKS.md").read_text().splitlines() if line.startswith(MARK)]
+    sources = {m.group(1) for line in lines if (m := re.search(r"\(`(bench/results/[^`]+)`\)", line))}
+    assert sources >= {f"bench/results/{p.name}" for p in (REPO / "bench" / "results").glob("*.json")}, sources
+    for line in lines:
+        if not line.endswith("current (selfcal_ros/ unchanged since)"):
+            continue
+        commit = re.search(r"at `([0-9a-f]{7,40})`", line)
+        assert commit, line
+        state, changed = status(commit.group(1))
+        assert state in ("current", "unknown"), f"{line}: {changed} file(s) of selfcal_ros/ changed since"
+
+
+def test_freshness_tells_current_from_stale() -> None:
+    from freshness import mark, recorded_commit, status
+
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
+    first = subprocess.run(["git", "rev-list", "--max-parents=0", "HEAD"], cwd=REPO, capture_output=True,
+                           text=True).stdout.split()[0]
+    assert recorded_commit({"commit": head}) == head and recorded_commit({"meta": {"git": "abc"}}) == "abc"
+    assert status(head)[0] == "current"         # HEAD against HEAD (selfcal_ros/ as committed)
+    assert status(first) == ("stale", status(first)[1]) and status(first)[1] > 0
+    assert status(None) == ("stale", -1) and status("0" * 40)[0] == "unknown"
+    assert "**stale**" in mark("x.json", {}) and mark("x.json", {"commit": head}).endswith("unchanged since)")
