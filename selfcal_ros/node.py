@@ -15,7 +15,6 @@ Test hook: SELFCAL_FAILPOINTS="worker_round:N,ingest:N" makes the next N worker 
 from __future__ import annotations
 
 import argparse
-import errno
 import os
 import re
 import sys
@@ -38,6 +37,7 @@ from std_srvs.srv import Trigger
 from selfcal_ros.core.gate import HoldReason
 from selfcal_ros.core.keyframes import frame_problem
 from selfcal_ros.errors import UserError
+from selfcal_ros.session import CalibrationStore, FrameQueue, Resumed, default_calibration_file, parse_failpoints
 
 NODE_NAME = "recalibrator"
 IMAGE_TOPIC = "/camera/image_raw"
@@ -51,64 +51,6 @@ PAUSE_FOR_IMAGES_S = 0.25      # the longest the solver waits between iterations
 LOG_REPEAT_S = 60.0          # a repeated warning is logged again at most this often, with a count
 STATIONARY_S = 10.0          # stream seconds without a keyframe before diagnostics says "no motion"
 LENS_DIAGNOSTICS = ("lens_shift_px", "lens_spread_px", "sigma_k1_px")   # refine_distortion: rim px
-
-
-def parse_failpoints(text: str) -> dict[str, int]:
-    """"worker_round:2,ingest:*" -> {"worker_round": 2, "ingest": -1} (-1: always)."""
-    out: dict[str, int] = {}
-    for item in filter(None, (x.strip() for x in text.split(","))):
-        name, _, n = item.partition(":")
-        out[name] = -1 if n in ("*", "") else int(n) if n.isdigit() else 0
-    return out
-
-
-class FrameQueue:
-    """Bounded FIFO of decoded frames between the image callback and the ingest thread; when full the *oldest*
-    frame is dropped (the newest motion matters most) and counted. `wait_idle` lets the worker give way to the
-    ingest: the solver holds the GIL inside each call into GTSAM, and an image thread that waits there each time
-    it releases the GIL (cv2, torch) fell behind a 10 Hz stream (measured: ingest p90 185 ms, 17.8 ms with it)."""
-
-    def __init__(self, size: int) -> None:
-        self.items: deque = deque()
-        self.size = size
-        self.dropped = 0
-        self.peak = 0                  # high-water mark: the bench and diagnostics show the bound holds
-        self.busy = False              # an item was taken and is being ingested
-        self.cond = threading.Condition()
-
-    def __len__(self) -> int:
-        return len(self.items)
-
-    def put(self, item: Any) -> None:
-        with self.cond:
-            while len(self.items) >= self.size:
-                self.items.popleft()
-                self.dropped += 1
-            self.items.append(item)
-            self.peak = max(self.peak, len(self.items))
-            self.cond.notify_all()
-
-    def get(self, timeout: float) -> Any | None:
-        with self.cond:
-            if not self.items:
-                self.cond.wait(timeout)
-            self.busy = bool(self.items)
-            return self.items.popleft() if self.items else None
-
-    def done(self) -> None:
-        """The item from get() is ingested."""
-        with self.cond:
-            self.busy = False
-            self.cond.notify_all()
-
-    def wait_idle(self, timeout: float) -> bool:
-        """Block until no frame waits or is being ingested (at most `timeout` s) -> whether it is idle."""
-        with self.cond:
-            return self.cond.wait_for(lambda: not self.items and not self.busy, timeout)
-
-
-def default_calibration_file(camera_name: str) -> Path:
-    return Path(os.environ.get("HOME", ".")) / ".ros" / "selfcal_ros" / f"{camera_name}.yaml"
 
 
 class RecalibratorNode(Node):
@@ -168,8 +110,7 @@ class RecalibratorNode(Node):
     def start(self, threads: bool = True) -> None:
         """threads=False: no ingest / worker threads (tests drive `ingest_pending()` and `worker_step()`)."""
         self.calib_file = Path(self.params["calibration_file"] or default_calibration_file(self.params["camera_name"]))
-        self._clean_stale_temp()
-        self._check_writable()
+        self._check_store()
         self._load_model()
         self._resume()
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -205,29 +146,19 @@ class RecalibratorNode(Node):
                 return args[-1] if len(args) == 2 else None
         return callback
 
-    def _clean_stale_temp(self) -> None:
-        """A process killed inside the atomic writer leaves its temp file (never the target): remove those."""
-        for tmp in self.calib_file.parent.glob(f".{self.calib_file.name}.*.tmp"):
-            try:
-                tmp.unlink()
-                self._log("warning", f"removed {tmp.name}, left by a save that was interrupted")
-            except OSError:
-                pass
+    def _store(self) -> CalibrationStore:
+        return CalibrationStore(self.calib_file, self.params["camera_model"], self.params["camera_name"],
+                                bool(self.params.get("refine_distortion")))
 
-    def _check_writable(self) -> None:
-        """Say at start-up, not at the first accepted calibration, that persistence cannot work."""
-        parent = self.calib_file.parent
-        try:
-            if parent.exists() and not parent.is_dir():
-                raise NotADirectoryError(errno.ENOTDIR, f"{parent} is not a directory")
-            parent.mkdir(parents=True, exist_ok=True)
-            problem = ("it is a directory" if self.calib_file.is_dir() else
-                       None if os.access(parent, os.W_OK) else f"{parent} is not writable")
-        except OSError as e:
-            problem = e.strerror or type(e).__name__
+    def _check_store(self) -> None:
+        """Leftovers of an interrupted save removed; an unwritable file said at start-up, not at the first accept."""
+        store = self._store()
+        for note in store.clean_stale_temp():
+            self._log("warning", note)
+        problem = store.write_problem()
         if problem:
-            self.save_error = f"calibration file {self.calib_file} cannot be written ({problem})"
-            self._log("error", f"{self.save_error}: calibrations are published but will not persist")
+            self.save_error = problem
+            self._log("error", f"{problem}: calibrations are published but will not persist")
 
     def _load_model(self) -> None:
         """Load the checkpoint at start-up. Without a usable one the node still serves the persisted / nominal
@@ -248,38 +179,14 @@ class RecalibratorNode(Node):
 
     def _resume(self) -> None:
         """A persisted calibration becomes the starting and published K; a corrupt one is set aside."""
-        from selfcal_ros.core.camera import PinholeCamera, read_camera_info_yaml
-        from selfcal_ros.core.fisheye_camera import FisheyeCamera
-
-        if not self.calib_file.is_file():
-            return
-        try:
-            info = read_camera_info_yaml(self.calib_file)
-            model = self.params["camera_model"]
-            # A fisheye file keeps its native parameters beside the equidistant K, D (FisheyeCamera.save_yaml).
-            cam = PinholeCamera.from_camera_info(info) if model == "pinhole" else \
-                FisheyeCamera.load_yaml(self.calib_file, model)
-        except UserError as e:
-            bad = self.calib_file.with_name(self.calib_file.name + ".corrupt")
-            try:
-                os.replace(self.calib_file, bad)
-                kept = f"file kept as {bad}"
-            except OSError as oe:
-                kept = f"could not set it aside ({oe.strerror})"
-            self._log("warning", f"calibration file unusable ({e}); starting from the nominal K, {kept}")
-            return
-        if model == "pinhole" and self.params.get("refine_distortion"):   # the saved D is what was learned
-            from selfcal_ros.core.distortion import NO_LENS, DistortedPinhole, LensDistortion
-
-            try:
-                cam = DistortedPinhole.of(cam, LensDistortion.from_camera_info(info) or NO_LENS)
-            except UserError as e:
-                self._log("warning", f"calibration file D unusable ({e}); starting from the nominal K")
-                return
-        self.start_camera = self.published = cam
-        self.nominal_info = {k: info[k] for k in ("d", "distortion_model")}
-        self.state = "resumed"
-        self.get_logger().info(f"resumed calibration from {self.calib_file}: {_fmt(cam)}")
+        got = self._store().resume()
+        if isinstance(got, str):
+            self._log("warning", got)
+        elif isinstance(got, Resumed):
+            self.start_camera = self.published = got.camera
+            self.nominal_info = got.lens_info
+            self.state = "resumed"
+            self.get_logger().info(f"resumed calibration from {self.calib_file}: {_fmt(got.camera)}")
 
     def stop(self) -> None:
         self._stop.set()
@@ -640,17 +547,12 @@ class RecalibratorNode(Node):
         self.pub_info.publish(msg)
 
     def _persist(self, cam) -> bool:
-        """Atomic write (temp file, fsync, rename): a crash or power cut leaves the old or the new file."""
-        d, model = self._distortion(cam)
-        try:
-            if hasattr(cam, "camera_info_and_residual"):   # a fisheye: equidistant K, D plus the native block
-                cam.save_yaml(self.calib_file, self.params["camera_name"])
-            else:
-                cam.save_yaml(self.calib_file, self.params["camera_name"], d, model)
-        except (OSError, UserError) as e:
+        """Atomic write (session.CalibrationStore.save): a crash or power cut leaves the old or the new file."""
+        error = self._store().save(cam, *self._distortion(cam))
+        if error:
             self.save_errors += 1
-            self.save_error = f"cannot save calibration to {self.calib_file}: {getattr(e, 'strerror', None) or e}"
-            self._log_throttled("error", self.save_error)
+            self.save_error = error
+            self._log_throttled("error", error)
             return False
         self.save_error = None
         return True

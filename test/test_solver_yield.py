@@ -10,7 +10,7 @@ import gtsam
 import numpy as np
 
 from selfcal_ros.core.calib.window_ba import _optimize
-from selfcal_ros.node import FrameQueue
+from selfcal_ros.session import FrameQueue
 
 
 def _graph() -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
