@@ -71,24 +71,20 @@ def test_unexciting_motion_publishes_only_the_nominal(tmp_path, motion, frames, 
     assert all(g["reason"].startswith("hold") for g in r["gate"])
 
 
-@pytest.mark.parametrize("seed, fx0", [(0, 793.69), (2, 649.38)])
-def test_kitti_frames_from_a_10_percent_wrong_nominal_publish_nothing_worse(tmp_path, kitti_drive, seed, fx0):
-    """The 78 shared real KITTI frames (little rotation) from a nominal 10 % long or short (cx 12.2 px, cy 3.5 px
-    off; kitti2bag --nominal-error 0.1): every decision has a reason and a confidence, and no published K has a
-    parameter further from the truth (P_rect_02) than the nominal's. Measured: nothing is published (the window's
-    rotation does not observe K), both signs."""
+def test_kitti_frames_from_a_10_percent_short_nominal_publish_nothing_worse(tmp_path, kitti_drive):
+    """The 78 shared real KITTI frames (little rotation) from a nominal 10 % short (cx 12.2 px, cy 3.5 px off;
+    kitti2bag --nominal-error 0.1 --seed 2; the 10 % long one is test_window's): every decision has a reason and
+    a confidence, and no published K has a parameter further from the truth (P_rect_02) than the nominal's.
+    Measured: nothing is published (0.4 deg of rotation observes nothing)."""
+    from test_window import _never_worse
+
     bag = tmp_path / "kitti.mcap"
-    out = run_cli("kitti2bag", str(kitti_drive), str(bag), "--nominal-error", "0.1", "--seed", str(seed))
+    out = run_cli("kitti2bag", str(kitti_drive), str(bag), "--nominal-error", "0.1", "--seed", "2")
     assert out.returncode == 0, out.stderr
     r = replay(bag, tmp_path, "--params", str(REPO / "launch_configs" / "kitti.yaml"))
-    assert r["frames"] == 78 and r["initial"]["fx"] == pytest.approx(fx0, abs=0.01)
+    assert r["frames"] == 78 and r["initial"]["fx"] == pytest.approx(649.38, abs=0.01)
     assert r["truth"]["fx"] == pytest.approx(721.5377, abs=0.01)
     assert r["gate"], r["reason"]
     assert all(isinstance(g["reason"], str) and g["reason"] for g in r["gate"])
     assert all(0.0 <= g["confidence"] <= 1.0 for g in r["gate"])
-    truth, nominal = r["truth"], r["initial"]
-    for p in r["published"]:
-        for n in ("fx", "fy"):
-            assert abs(p[n] / truth[n] - 1) <= abs(nominal[n] / truth[n] - 1) + 5e-4, (n, p)
-        for n in ("cx", "cy"):
-            assert abs(p[n] - truth[n]) <= abs(nominal[n] - truth[n]) + 0.05, (n, p)
+    _never_worse(r)
