@@ -27,3 +27,5 @@ def test_live_node_publishes_a_better_calibration_at_image_resolution(ros_env, t
     assert "calibrated" in out.stdout and "truth" in out.stdout
     # the calibrated K beats the nominal on fx (the gate accepted something better than the 15 % wrong start)
     assert abs(r["error"]["fx_pct"]) < abs(r["nominal_error"]["fx_pct"]), (r["error"], r["reason"])
+    # under the aspect tie fy comes with it (the synthetic nominal keeps the pixel aspect)
+    assert abs(r["error"]["fy_pct"]) < abs(r["nominal_error"]["fy_pct"]), (r["error"], r["reason"])

@@ -8,9 +8,10 @@ from __future__ import annotations
 
 import argparse
 
-# The synthetic profile (launch_configs/synthetic.yaml): the synthetic nominal error perturbs fx and fy
-# independently, so the aspect tie is off and fy is learned from the pitch the `turns` motion carries.
-DEMO_PARAMS = {"aspect_tie": "false", "device": "auto"}
+# The node's defaults. The synthetic nominal error scales fx and fy alike (data/camerainfo.perturb_K keeps the
+# pixel aspect), so the default aspect tie holds. Untied (as this demo once ran), fy needs 5 deg of pitch in the
+# window, which `turns` does not carry: fy stayed at the nominal's +15 % while fx came to +0.93 %.
+DEMO_PARAMS = {"device": "auto"}
 
 
 def register(sub: argparse._SubParsersAction) -> None:
