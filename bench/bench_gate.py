@@ -13,12 +13,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing
 import subprocess
 import sys
 import tempfile
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import yaml
@@ -27,7 +25,7 @@ REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 sys.path.insert(0, str(REPO / "bench"))
 from bench_window import _worse  # noqa: E402
-from measure import write_results  # noqa: E402
+from measure import run_pool, write_results  # noqa: E402
 
 LENS = (-0.28, 0.07, 0.0, 0.0, 0.0)
 TRUTH = [("turns", s, 640, 192, False) for s in (13, 5, 6)] + [("turns", s, 1242, 375, False) for s in (21, 22)] \
@@ -81,11 +79,7 @@ def main() -> int:
             specs += [(f"truth {m}", s, w, h, lens, 0.0, over) for m, s, w, h, lens in TRUTH]
         if a.cases in ("off", "all"):
             specs += [(f"{round(100 * e)}% {m}", s, w, h, lens, e, over) for m, s, w, h, lens, e in OFF]
-    rows = []
-    with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as ex:
-        for row in ex.map(_case, specs):
-            print(json.dumps(row), flush=True)
-            rows.append(row)
+    rows = run_pool(_case, specs)
     write_results(a.out, "bench/bench_gate.py", rows=rows)
     return 0
 

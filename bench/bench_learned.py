@@ -12,19 +12,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing
 import statistics
 import sys
 import tempfile
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import yaml
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "bench"))
-from measure import write_results  # noqa: E402
+from measure import run_pool, write_results  # noqa: E402
 
 
 def _flipped_model(path: Path) -> Path:
@@ -84,11 +82,7 @@ def main() -> int:
     specs = [(f"{'on' if on else 'off'} seed {s}", s, {"learn_online": on}, False) for s in a.seeds
              for on in (True, False)]
     specs.append(("flipped yaw seed 0", 0, {}, True))
-    rows = []
-    with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as ex:
-        for row in ex.map(_case, specs):
-            print(json.dumps({k: v for k, v in row.items() if k != "series"}), flush=True)
-            rows.append(row)
+    rows = run_pool(_case, specs, hide=("series",))
     on = [r for r in rows if r["params"].get("learn_online") and not r["flipped_yaw"]]
     off = {r["seed"]: r for r in rows if r["params"].get("learn_online") is False}
     summary = {

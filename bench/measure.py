@@ -111,6 +111,20 @@ def results_header(script: str) -> dict:
             "loadavg": os.getloadavg()}
 
 
+def run_pool(fn, specs: list, workers: int = 2, hide: tuple[str, ...] = ()) -> list:
+    """fn(spec) for each spec in `workers` spawned processes (a fork after torch or GTSAM ran has deadlocked),
+    printing each row as JSON (less the `hide` keys) as it comes -> the rows, in spec order."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    rows = []
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as ex:
+        for row in ex.map(fn, specs):
+            print(json.dumps({k: v for k, v in row.items() if k not in hide}), flush=True)
+            rows.append(row)
+    return rows
+
+
 def write_results(out: str | Path, script: str, **body) -> None:
     """bench/results JSON: results_header(script) then `body`, written to `out`."""
     Path(out).write_text(json.dumps({**results_header(script), **body}, indent=1) + "\n")

@@ -68,8 +68,8 @@ PARAMS: tuple[ParamSpec, ...] = (
               "triplets)", 1, 1000),
     ParamSpec("corner_weight", 0.1, "Learned path: weight of the tracked corners' Huber reprojection error (net "
               "px)", 0.0, 100.0),
-    ParamSpec("pose_pull_weight", 0.01, "Learned path: weight per squared degree between the pose net's and the "
-              "bundle's rotations", 0.0, 100.0),
+    ParamSpec("pose_pull_weight", 0.01, "Learned path: weight of the Huber (0.5 deg) gap between the pose net's "
+              "and the bundle's rotations, once the window solves the focal", 0.0, 100.0),
     ParamSpec("learned_sigma_floor", 0.05, "Learned path: least relative 1-sigma of its focal (the accuracy it is "
               "trusted to; measured in bench/results/learned.json)", 1e-6, 1.0),
     ParamSpec("max_disagreement_sigmas", 3.0, "An accept holds when the learned and the geometric focal are further "

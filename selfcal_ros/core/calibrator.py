@@ -102,7 +102,7 @@ class CalibratorConfig:
     learn_online: bool = True
     learn_steps: int = 4                # gradient steps per round (CPU: ~0.15 s each at 320x96, 4 triplets)
     corner_weight: float = 0.1          # the tracked corners' Huber reprojection error (net px) in the loss
-    pose_pull_weight: float = 0.01      # per squared degree between the pose net's and the bundle's rotations
+    pose_pull_weight: float = 0.01      # Huber (0.5 deg) gap between the pose net's and the bundle's rotations
     # The learned focal's relative 1-sigma is at least this: its measured error (bench/results/learned.json).
     learned_sigma_floor: float = 0.05
     max_disagreement_sigmas: float = 3.0   # learned and geometric focal further apart than this (combined): hold
@@ -335,7 +335,7 @@ class OnlineCalibrator:
             + ([{"params": shape, "lr": cfg.lr_intrinsics * cfg.lr_shape_scale}] if shape else []))
         self.rng = np.random.default_rng(cfg.seed)
         self.round_estimates: deque[Camera] = deque(maxlen=cfg.aggregate_rounds)
-        self._learned_fx: list[dict[str, float]] = []   # the learned fx .. cy after each recent round (image px)
+        self._learned_history: list[dict[str, float]] = []   # the learned fx .. cy after each recent round (image px)
         self._learned_steps = 0
         self.gate.reset()
 
@@ -801,12 +801,13 @@ class OnlineCalibrator:
         if cfg.refine_distortion:    # px at the image rim: the candidate lens against the published one, and the
             excitation["lens_shift_px"] = published.shape_distance_px(ev.candidate)   # spread over the stable rounds
             excitation["lens_spread_px"] = self.gate.shape_spread_px()
-        if decision.accepted and learned is not None:
-            self._anchor_learning(decision.camera)
         with self._lock:
-            if decision.accepted and self.image_size == size:
+            taken = decision.accepted and self.image_size == size
+            if taken:
                 self.published = decision.camera
             self.rounds += 1
+            if taken and learned is not None:
+                self._anchor_learning(decision.camera)
             return Estimate(self.rounds, stamp, ev.candidate, ev.candidate, ev.result.rms_px,
                             decision.loss_published, decision.loss_candidate, excitation, ev.observed, decision,
                             self.published, learned)
@@ -819,7 +820,7 @@ class OnlineCalibrator:
         self.intrinsics.set_camera(camera.pinhole.scaled(self.config.net_width, self.config.net_height))
         for p in self.intrinsics.raw.values():
             self.optimizer.state.pop(p, None)
-        self._learned_fx.clear()
+        self._learned_history.clear()
 
     def _cross_check(self, decision: GateDecision, learned: LearnedEstimate, sigma_fx_px: float,
                      published: Camera) -> GateDecision:
@@ -876,11 +877,11 @@ class OnlineCalibrator:
         self.net_steps += len(losses)
         self._learned_steps += len(losses)
         now = self.intrinsics.camera().scaled(*size)
-        self._learned_fx.append(now.as_dict())
-        del self._learned_fx[:-cfg.aggregate_rounds]
+        self._learned_history.append(now.as_dict())
+        del self._learned_history[:-cfg.aggregate_rounds]
         # The estimate: the median over the recent rounds (one step moves the focal by ~0.5 %, so single rounds wobble)
-        camera = PinholeCamera(*size, **{n: float(np.median([v[n] for v in self._learned_fx])) for n in PARAM_NAMES})
-        sigma, settled = learned_sigma([v["fx"] for v in self._learned_fx], cfg.learned_sigma_floor)
+        camera = PinholeCamera(*size, **{n: float(np.median([v[n] for v in self._learned_history])) for n in PARAM_NAMES})
+        sigma, settled = learned_sigma([v["fx"] for v in self._learned_history], cfg.learned_sigma_floor)
         return LearnedEstimate(camera, sigma, settled, self._learned_steps, float(checked[0]),
                                float(checked[len(losses) - 1]))
 
@@ -888,9 +889,11 @@ class OnlineCalibrator:
         """The triplets whose frozen depth is finite; the others leave the buffer, with an event. Checked once per
         triplet. Why: a NaN depth makes a NaN sampling grid, and grid_sample's backward has crashed the process on
         one (a failing depth backend: a broken ONNX export, fp16 overflow)."""
-        for t in triplets:
-            if "depth_ok" not in t.cache:
-                t.cache["depth_ok"] = bool(torch.isfinite(t.depth).all())
+        new = [t for t in triplets if "depth_ok" not in t.cache]
+        if new:                      # one host sync for all the new triplets
+            ok = torch.stack([torch.isfinite(t.depth).all() for t in new]).cpu().tolist()
+            for t, good in zip(new, ok):
+                t.cache["depth_ok"] = good
         bad = [t for t in triplets if not t.cache["depth_ok"]]
         if bad:
             with self._lock:
@@ -902,14 +905,19 @@ class OnlineCalibrator:
         """triplet id -> (its corners tracked into both sources or None, the bundle's (2, 3) rotations or None),
         from the window as the last round left it. The rotations only once the window solves the focal: before
         that its poses sit at the published focal, and rotation trades with the focal (flow ~ f x angle), so a
-        pull toward them held the learned focal at a 15 % wrong nominal (measured, turns seed 0)."""
+        pull toward them held the learned focal at a 15 % wrong nominal (measured, turns seed 0). A keyframe's
+        tracks do not change once tracked, so a triplet's corners are kept until the tracker rejects more tracks."""
         tracker, bundle = self.window.tracker, self.window.bundle
         poses = bundle.poses if bundle is not None and "fx" in self.window.excited else {}
         size = self.window.track_size
         geo: dict[int, tuple] = {}
         for t in triplets:
             kfs = tuple(f.index for f in t.frames)
-            corners = triplet_corners(tracker, kfs, t.depth, size) if size[0] else None
+            kept = t.cache.get("corners")
+            if kept is None or kept[0] != len(tracker.rejected):
+                kept = (len(tracker.rejected), triplet_corners(tracker, kfs, t.depth, size) if size[0] else None)
+                t.cache["corners"] = kept
+            corners = kept[1]
             rot = bundle_rotations(poses, kfs)
             geo[t.id] = (corners, None if rot is None else rot.to(self.device))
         return geo
@@ -917,7 +925,7 @@ class OnlineCalibrator:
     def _learned_objective(self, batch: list[Triplet], geo: dict[int, tuple]) -> torch.Tensor:
         """The learned path's loss on a batch (differentiable in the IntrinsicNet and the pose decoder): photometric
         (min-reprojection, auto-mask, SSIM + L1; the depth is frozen, so its smoothness term is a constant and left
-        out) + corner_weight x the corners' Huber reprojection + pose_pull_weight x the squared rotation gap (deg)
+        out) + corner_weight x the corners' Huber reprojection + pose_pull_weight x the Huber (0.5 deg) rotation gap
         to the bundle."""
         cfg = self.config
         frames, depth, ident = self._stack(batch)

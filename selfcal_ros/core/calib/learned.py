@@ -74,7 +74,7 @@ def triplet_corners(tracker: WindowTracker, kfs: tuple[int, int, int], depth: to
         if src is None:
             return None
         ids, ia, ib = np.intersect1d(cur.ids, src.ids, return_indices=True)
-        keep = np.array([i not in tracker.rejected for i in ids], dtype=bool)
+        keep = ~np.isin(ids, np.fromiter(tracker.rejected, np.int64, len(tracker.rejected)))
         if keep.sum() < min_corners:
             return None
         pc = to_net_px(cur.pts[ia[keep]].astype(np.float64), track_size, (w, h))
