@@ -1,4 +1,5 @@
-"""KITTI raw drives -> bags (mcap, sqlite3, grey cameras), calib/timestamp parsing, split files, bad folders."""
+"""KITTI raw drives and odometry sequences -> bags (mcap, sqlite3, grey cameras, a given nominal K), calib/timestamp
+parsing, split files, bad folders."""
 from __future__ import annotations
 
 import shutil
@@ -110,6 +111,61 @@ def test_calib_in_drive_folder_and_timestamps_round_trip(tmp_path):
     stamps = np.array([1317042145_964389445, 1317042146_068000000], np.int64)
     kitti.write_timestamps(tmp_path / "t.txt", stamps)
     np.testing.assert_array_equal(kitti.read_timestamps(tmp_path / "t.txt"), stamps)
+
+
+ODOMETRY_P = {0: "7.188560e+02 0 6.071928e+02 0 0 7.188560e+02 1.852157e+02 0 0 0 1 0",
+              2: "7.188560e+02 0 6.071928e+02 4.538225e+01 0 7.188560e+02 1.852157e+02 -1.130887e-01 0 0 1 "
+                 "3.779761e-03"}
+
+
+def _odometry_sequence(root: Path, n: int = 4, times: str | None = None) -> Path:
+    """A KITTI odometry sequence folder (sequences/07): grey image_0, colour image_2 (1241x376 like KITTI's, n
+    frames of noise), calib.txt with P0..P3 and Tr, times.txt."""
+    seq = root / "sequences" / "07"
+    rng = np.random.default_rng(0)
+    for cam, shape in ((0, (376, 1241)), (2, (376, 1241, 3))):
+        (seq / f"image_{cam}").mkdir(parents=True)
+        for i in range(n):
+            cv2.imwrite(str(seq / f"image_{cam}" / f"{i:06d}.png"), rng.integers(0, 255, shape, np.uint8))
+    lines = [f"P{c}: {ODOMETRY_P[min(c // 2 * 2, 2)]}" for c in range(4)] + ["Tr: " + " ".join(["0"] * 12)]
+    (seq / "calib.txt").write_text("\n".join(lines) + "\n")
+    (seq / "times.txt").write_text(times if times is not None else
+                                   "".join(f"{0.103638 * i:.6e}\n" for i in range(n)))
+    return seq
+
+
+def test_odometry_sequence_converts_with_its_times_and_a_given_nominal(tmp_path):
+    """The held-back real turn is KITTI odometry (image_0, calib.txt, times.txt): it converts as it is, grey, with
+    P0 as the truth, its own times, and the starting K given on the command line."""
+    seq = _odometry_sequence(tmp_path)
+    out = tmp_path / "odo.mcap"
+    r = run_cli("kitti2bag", str(seq), str(out), "--camera", "0", "--nominal-k", "790", "790", "590", "190")
+    assert r.returncode == 0, r.stderr
+    frames = list(read_frames(out))
+    assert len(frames) == 4 and all(f.encoding == "mono8" and f.image.shape == (376, 1241, 3) for f in frames)
+    np.testing.assert_array_equal(np.diff([f.stamp_ns for f in frames]), [103_638_000] * 3)
+    np.testing.assert_allclose(_fx_fy_cx_cy(read_camera_info(out, TRUTH_TOPIC)), [718.856, 718.856, 607.1928,
+                                                                                 185.2157])
+    nominal = read_camera_info(out, INFO_TOPIC)
+    assert _fx_fy_cx_cy(nominal) == [790, 790, 590, 190] and (nominal["width"], nominal["height"]) == (1241, 376)
+    d = kitti.load_drive(seq, 2)
+    assert d.colour and len(d) == 4 and d.K[0, 2] == pytest.approx(607.1928)
+
+
+def test_bad_odometry_sequences_give_one_clear_line(tmp_path):
+    cases = [(_odometry_sequence(tmp_path / "a", times="0.0\n0.1\n"), {}, "2 times for 4 images"),
+             (_odometry_sequence(tmp_path / "b", times="0.0\n0.2\n0.1\n0.3\n"), {}, "do not increase"),
+             (_odometry_sequence(tmp_path / "c", times="0.0\nnoon\n"), {}, "not a time"),
+             (_odometry_sequence(tmp_path / "d"), {"raw": True}, "only rectified"),
+             (_odometry_sequence(tmp_path / "e"), {"camera": 1}, "cameras present: image_0, image_2")]
+    for seq, kwargs, words in cases:
+        with pytest.raises(UserError, match=words):
+            kitti.load_drive(seq, **{"camera": 0, **kwargs})
+    out = tmp_path / "x.mcap"
+    r = run_cli("kitti2bag", str(tmp_path / "e" / "sequences" / "07"), str(out),
+                "--camera", "0", "--nominal-k", "0", "700", "600", "180")
+    assert r.returncode == 2 and "positive focal" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1 and not out.exists()
 
 
 def test_splits_shipped_and_by_path(tmp_path):

@@ -1,8 +1,12 @@
-"""KITTI raw drives (images, timestamps, rectified calibration) and the eigen / eigen_zhou split files.
+"""KITTI raw drives and odometry sequences (images, timestamps, rectified calibration), and the eigen / eigen_zhou
+split files.
 
-Layout: <date>/calib_cam_to_cam.txt and <date>/<date>_drive_XXXX_sync/image_0N/{data/*.png, timestamps.txt}.
-Cameras 0, 1 are grey, 2, 3 colour. K of camera N is the left 3x3 of P_rect_0N at size S_rect_0N (the images are
-rectified); a calib file may hold only those fields.
+Raw layout: <date>/calib_cam_to_cam.txt and <date>/<date>_drive_XXXX_sync/image_0N/{data/*.png, timestamps.txt}.
+K of camera N is the left 3x3 of P_rect_0N at size S_rect_0N (the images are rectified); a calib file may hold only
+those fields.
+Odometry layout: sequences/NN/{calib.txt, times.txt, image_N/*.png}; K of camera N is the left 3x3 of PN, at the
+images' own size; times.txt holds seconds from the sequence's start.
+Cameras 0, 1 are grey, 2, 3 colour, in both.
 """
 from __future__ import annotations
 
@@ -94,14 +98,18 @@ def read_calib(path: str | Path) -> dict[str, np.ndarray]:
 def camera_intrinsics(calib: dict[str, np.ndarray], camera: int,
                       source: str = "calib") -> tuple[np.ndarray, tuple[int, int] | None]:
     """(K (3, 3), (width, height) from S_rect_0N or None) of `camera` in a parsed calib file."""
-    key = f"P_rect_0{camera}"
+    return projection_K(calib, f"P_rect_0{camera}", camera, source), _size(calib, f"S_rect_0{camera}")
+
+
+def projection_K(calib: dict[str, np.ndarray], key: str, camera: int, source: str) -> np.ndarray:
+    """K (3, 3): the left 3x3 of the 3x4 projection `key` of a parsed calib file, checked."""
     P = calib.get(key)
     if P is None or P.size != 12:
         raise UserError(f"{source}: no valid {key} (12 numbers) for camera {camera}")
     K = P.reshape(3, 4)[:, :3].copy()
     if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
         raise UserError(f"{source}: {key} has invalid focal lengths")
-    return K, _size(calib, f"S_rect_0{camera}")
+    return K
 
 
 def _size(calib: dict[str, np.ndarray], key: str) -> tuple[int, int] | None:
@@ -189,8 +197,55 @@ def _date_epoch_ns(drive_dir: Path) -> int:
     return FALLBACK_EPOCH_NS
 
 
+def is_odometry_sequence(folder: Path) -> bool:
+    """True for a KITTI odometry sequence folder (calib.txt beside image_N/), as opposed to a raw drive."""
+    return (folder / "calib.txt").is_file() and any(p.is_dir() for p in folder.glob("image_?"))
+
+
+def read_odometry_times(path: str | Path) -> np.ndarray:
+    """An odometry times.txt (seconds from the start, one per line) -> (N,) int64 ns from the start."""
+    out = []
+    for i, line in enumerate(Path(path).read_text().splitlines()):
+        if not line.strip():
+            continue
+        try:
+            t = float(line)
+        except ValueError:
+            raise UserError(f"{path}:{i + 1}: not a time in seconds: {line.strip()[:40]!r}") from None
+        if not np.isfinite(t):
+            raise UserError(f"{path}:{i + 1}: not a finite time: {line.strip()[:40]!r}")
+        out.append(round(t * 1e9))
+    return np.asarray(out, np.int64)
+
+
+def load_odometry_sequence(seq_dir: str | Path, camera: int = 0) -> KittiDrive:
+    """Index one camera of a KITTI odometry sequence (sequences/NN): image_N/*.png, calib.txt's PN, times.txt.
+    The stamps start at FALLBACK_EPOCH_NS (a sequence has no date); 10 Hz when times.txt is missing."""
+    seq = Path(seq_dir)
+    img_dir = seq / f"image_{camera}"
+    paths = sorted(p for p in img_dir.iterdir() if p.suffix.lower() in _IMAGE_EXT) if img_dir.is_dir() else []
+    if not paths:
+        have = sorted(p.name for p in seq.glob("image_?") if p.is_dir())
+        raise UserError(f"no images in {img_dir}" + (f" (cameras present: {', '.join(have)})" if have else ""))
+    calib_path = seq / "calib.txt"
+    K = projection_K(read_calib(calib_path), f"P{camera}", camera, str(calib_path))
+    h, w = load_image(paths[0], camera in (2, 3)).shape[:2]
+    times = seq / "times.txt"
+    if times.is_file():
+        rel = read_odometry_times(times)
+        if len(rel) < len(paths):
+            raise UserError(f"{times}: {len(rel)} times for {len(paths)} images")
+        rel = rel[:len(paths)]
+        if np.any(np.diff(rel) <= 0):
+            raise UserError(f"{times}: the times do not increase")
+    else:
+        rel = np.arange(len(paths), dtype=np.int64) * FRAME_PERIOD_NS
+    return KittiDrive(seq, camera, paths, FALLBACK_EPOCH_NS + rel, K, w, h, calib_path)
+
+
 def load_drive(drive_dir: str | Path, camera: int = 2, raw: bool = False) -> KittiDrive:
-    """Index one camera of a KITTI raw drive (no images are decoded except the first, for its size).
+    """Index one camera of a KITTI raw drive, or of an odometry sequence (no images are decoded except the first,
+    for its size).
 
     raw: the unrectified, distorted frames (raw_distorted_0N/ when the drive has it, else image_0N/ as in KITTI's
     unsynced extract) with K_0N and D_0N, instead of the rectified ones with P_rect_0N."""
@@ -199,6 +254,10 @@ def load_drive(drive_dir: str | Path, camera: int = 2, raw: bool = False) -> Kit
     drive = Path(drive_dir)
     if not drive.is_dir():
         raise UserError(f"KITTI drive folder not found: {drive}")
+    if is_odometry_sequence(drive):
+        if raw:
+            raise UserError(f"{drive} is a KITTI odometry sequence: it has only rectified frames (drop --raw)")
+        return load_odometry_sequence(drive, camera)
     cam_dir = drive / f"image_0{camera}"
     if raw and (drive / f"raw_distorted_0{camera}").is_dir():
         cam_dir = drive / f"raw_distorted_0{camera}"
