@@ -119,6 +119,38 @@ def test_kitti_split_triplets_and_calibrated_k(tmp_path, kitti_drive):
         kitti_clips(root, split)
 
 
+def test_synthetic_and_real_frames_train_together(tmp_path, kitti_drive):
+    """--data synthetic,kitti: the real triplets come --real-repeat times over, depth supervision reaches only the
+    synthetic ones (a real triplet's depth is zeros and left out of the loss), and one training step runs on the
+    mix. A mix of two cameras is refused."""
+    from selfcal_ros.train.supervision import scale_invariant_log_error
+
+    split = tmp_path / "split.txt"
+    split.write_text("".join(f"2011_09_26/{kitti_drive.name} {i} l\n" for i in (1, 2)))
+    # the synthetic K at this size is KITTI's scaled (the generator's default), so the two sources agree
+    mix = ["--data", "synthetic,kitti", "--kitti-root", str(kitti_drive.parents[1]), "--split", str(split),
+           "--real-repeat", "3", "--depth-supervision", "1", "--motions", "turns", "--seeds", "0", "--frames", "4",
+           "--width", "320", "--height", "96", "--batch", "2", "--scales", "0", "--device", "cpu", "--no-progress",
+           *light_cli_args()]
+    model, ds, cfg, _, _ = _build(*mix, "--steps", "1", "--out", str(tmp_path / "mix"))
+    names = [ds.clips[c].name for c, _ in ds.items]
+    assert names.count(f"2011_09_26/{kitti_drive.name}/image_02") == 6 and len(names) == 2 + 6
+    real = next(i for i, n in enumerate(names) if n.startswith("2011"))
+    assert float(ds[real]["depth"].abs().max()) == 0 and float(ds[0]["depth"].min()) > 0
+    pred = torch.rand(2, 1, 8, 8) + 1
+    gt = torch.stack([torch.zeros(1, 8, 8), 2 * pred[1]])       # real (none), synthetic (exactly 2x the prediction)
+    assert float(scale_invariant_log_error(pred, gt)) == pytest.approx(0, abs=1e-3)
+    assert float(scale_invariant_log_error(pred, gt.roll(1, dims=3))) > 0.01
+    assert float(scale_invariant_log_error(pred, torch.zeros_like(gt))) == 0
+    trainer = Trainer(model, ds, cfg, init_distributed("cpu"), tmp_path / "mix")
+    losses, _ = trainer.train_step(torch.utils.data.default_collate([ds[real], ds[0]]))
+    assert np.isfinite(losses["loss"]) and losses["depth_sup"] > 0
+    with pytest.raises(Exception, match="one K is trained"):
+        _build(*mix, "--nominal-error", "0.1", "--steps", "1", "--out", str(tmp_path / "two"))
+    with pytest.raises(Exception, match="comma list"):
+        _build(*mix, "--data", "synthetic,synthetic", "--steps", "1", "--out", str(tmp_path / "bad"))
+
+
 def test_bag_clips_carry_nominal_and_true_k(tmp_path):
     from selfcal_ros.data import bags
     from selfcal_ros.data.synthetic import generate

@@ -7,7 +7,9 @@ import argparse
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("evaluate", help="depth metrics (Eigen protocol) and K error of a checkpoint")
     p.add_argument("checkpoint", nargs="?", help="model checkpoint (default: the bundled model)")
-    p.add_argument("--data", choices=("synthetic", "kitti", "bag"), default="synthetic")
+    p.add_argument("--data", choices=("synthetic", "kitti", "bag", "landmarks"), default="synthetic",
+                   help="landmarks: real frames of one KITTI drive (--drive) against the window bundle's "
+                   "triangulated landmarks, K held at the drive's calibration")
     p.add_argument("--motions", default="turns,mixed", help="synthetic: motions")
     p.add_argument("--seeds", default="1000-1003", help="synthetic: held-back seeds (training used low ones)")
     p.add_argument("--frames", type=int, default=40, help="synthetic: frames per sequence")
@@ -17,6 +19,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--split", default="eigen", help="kitti: split file or shipped name (eigen -> test_files)")
     p.add_argument("--gt-depths", help="kitti: gt_depths.npz in split order (else velodyne_points are projected)")
     p.add_argument("--bags", nargs="+", help="bag: K error only, against /ground_truth/camera_info")
+    p.add_argument("--drive", help="landmarks: a KITTI raw drive or odometry sequence folder")
+    p.add_argument("--camera", type=int, default=2, help="landmarks: KITTI camera (default 2)")
+    p.add_argument("--frame-range", default=None, metavar="A-B",
+                   help="landmarks: the frames to use, e.g. 0-29 (default: all); they must move")
     p.add_argument("--onnx", help="run depth through this exported depth.onnx (onnxruntime) instead of torch")
     p.add_argument("--crop", choices=("garg", "none"), default="garg")
     p.add_argument("--no-median-scaling", action="store_true")
@@ -65,6 +71,8 @@ def run(args: argparse.Namespace) -> int:
     cfg = model.config
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    if args.data == "landmarks":
+        return _landmarks(args, model, ckpt, device)
     clips = _clips(args, cfg.width, cfg.height)
     if args.onnx:
         from selfcal_ros.export import OnnxDepth
@@ -82,5 +90,58 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         result = {"command": shlex.join(["selfcal", *sys.argv[1:]]), "checkpoint": ckpt, "data": args.data,
                   "depth": depth, "intrinsics": intrinsics, "runtime": "onnxruntime" if args.onnx else "torch"}
+        Path(args.json).write_text(json.dumps(result, indent=1))
+    return 0
+
+
+def _landmarks(args: argparse.Namespace, model, ckpt: str, device) -> int:
+    """--data landmarks: the net's depth on real frames against the window bundle's landmarks (no depth sensor)."""
+    import json
+    import shlex
+    import sys
+    from pathlib import Path
+
+    import cv2
+    import torch
+
+    from selfcal_ros.core.camera import PinholeCamera
+    from selfcal_ros.data.kitti import load_drive, load_image
+    from selfcal_ros.errors import UserError
+    from selfcal_ros.evaluate.landmarks import landmark_depths, sparse_depth_metrics
+    from selfcal_ros.evaluate.report import format_table
+    from selfcal_ros.train.sources import parse_int_list
+
+    if not args.drive:
+        raise UserError("--data landmarks needs --drive DIR (a KITTI raw drive or odometry sequence)")
+    drive = load_drive(args.drive, args.camera)
+    index = list(range(len(drive)))
+    if args.frame_range:
+        wanted = set(parse_int_list(args.frame_range))
+        index = [i for i in index if i in wanted]
+    if len(index) < 6:
+        raise UserError(f"--frame-range {args.frame_range} selects {len(index)} of the drive's {len(drive)} "
+                        "frames; the bundle needs at least 6")
+    images = [load_image(drive.image_paths[i]) for i in index]
+    K = drive.K
+    camera = PinholeCamera(drive.width, drive.height, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+    refs = landmark_depths(images, camera, [float(drive.stamps_ns[i]) * 1e-9 for i in index])
+    cfg = model.config
+
+    def depth_of(i: int):
+        x = cv2.resize(images[i], (cfg.width, cfg.height), interpolation=cv2.INTER_AREA)
+        with torch.no_grad():
+            img = torch.from_numpy(x).permute(2, 0, 1).float()[None].to(device) / 255
+            return model.predict_depth(img)[0, 0].cpu().numpy()
+
+    m = sparse_depth_metrics(depth_of, refs, (drive.width, drive.height))
+    if not m["images"]:
+        raise UserError(f"no keyframe of {drive.path} has 20 well-triangulated landmarks (frames that barely "
+                        "move give none): choose moving frames with --frame-range")
+    span = f"frames {index[0]}-{index[-1]}" if args.frame_range else "all frames"
+    print(format_table({"landmarks": m}, None, f"{Path(ckpt).name} on {drive.path.name} ({span}): against "
+                       f"{m['points']} bundle landmarks, per-image median scaling"))
+    if args.json:
+        result = {"command": shlex.join(["selfcal", *sys.argv[1:]]), "checkpoint": ckpt, "data": "landmarks",
+                  "drive": str(drive.path), "frames": [index[0], index[-1]], "depth": {"landmarks": m}}
         Path(args.json).write_text(json.dumps(result, indent=1))
     return 0

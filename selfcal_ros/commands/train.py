@@ -9,7 +9,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Self-supervised training. Under torchrun the same command runs DDP "
                                    "(gloo on CPU, nccl on CUDA); rank 0 alone writes checkpoints and logs.")
     d = p.add_argument_group("data")
-    d.add_argument("--data", choices=("synthetic", "kitti", "bag"), default="synthetic")
+    d.add_argument("--data", default="synthetic",
+                   help="synthetic, kitti or bag, or a comma list of them trained together (one K for all: their "
+                   "cameras must agree), e.g. synthetic,kitti")
+    d.add_argument("--real-repeat", type=int, default=1, metavar="N",
+                   help="with a comma list: each kitti / bag triplet N times per epoch (a few real frames among "
+                   "many synthetic ones)")
     d.add_argument("--kitti-root", help="KITTI raw root (holds 2011_09_26/... folders)")
     d.add_argument("--split", default="eigen_zhou",
                    help="split file of 'folder frame side' lines, or a shipped split name (eigen_zhou)")
@@ -38,7 +43,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     m.add_argument("--gt-pose", action="store_true",
                    help="synthetic, with --gt-depth: hold the relative poses at the truth (K-only learning)")
     m.add_argument("--depth-supervision", type=float, default=0.0,
-                   help="synthetic: weight of a scale-free loss against the true depth (0: self-supervised only)")
+                   help="synthetic: weight of a scale-free loss against the true depth (0: self-supervised only); "
+                   "with a comma list of --data, on the synthetic triplets only")
     o = p.add_argument_group("optimisation")
     g = o.add_mutually_exclusive_group()
     g.add_argument("--steps", type=int, help="optimiser steps")

@@ -52,8 +52,10 @@ class TripletDataset(Dataset):
         if self.augment is not None:
             frames = self.augment(frames, np.random.default_rng([self.seed, self.epoch, i]))
         item = {"frames": frames, "index": i}
-        if self.with_depth:
-            item["depth"] = torch.from_numpy(np.asarray(clip.depth(t), dtype=np.float32))[None]
+        if self.with_depth:      # zeros for a clip without depth (a real one among synthetic): the loss skips it
+            d = clip.depth(t)
+            item["depth"] = (torch.zeros(1, self.height, self.width) if d is None
+                             else torch.from_numpy(np.asarray(d, dtype=np.float32))[None])
         if self.with_pose:
             item["pose"] = torch.from_numpy(np.stack([clip.relative_pose(t - 1, t),
                                                       clip.relative_pose(t + 1, t)]).astype(np.float32))

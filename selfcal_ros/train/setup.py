@@ -44,25 +44,63 @@ def parse_nominal(text: str | None) -> tuple[dict[str, float], tuple[int, int] |
     return dict(zip(("fx", "fy", "cx", "cy"), v[:4])), size
 
 
+SOURCES = ("synthetic", "kitti", "bag")
+
+
+def parse_sources(text: str) -> tuple[str, ...]:
+    """--data 'synthetic,kitti' -> ("synthetic", "kitti"): known names, each once."""
+    names = tuple(n.strip() for n in str(text).split(",") if n.strip())
+    bad = [n for n in names if n not in SOURCES]
+    if not names or bad or len(set(names)) != len(names):
+        raise UserError(f"--data takes {', '.join(SOURCES)} or a comma list of them, each once; got {text!r}")
+    return names
+
+
 def build_clips(args: argparse.Namespace, width: int, height: int) -> list:
-    """The training clips for --data synthetic|kitti|bag."""
-    if args.data == "synthetic":
+    """The training clips of every --data source (real ones --real-repeat times over, when mixed)."""
+    sources = parse_sources(args.data)
+    repeat = getattr(args, "real_repeat", 1)
+    if repeat < 1:
+        raise UserError(f"--real-repeat must be >= 1, got {repeat}")
+    clips: list = []
+    for source in sources:
+        part = _source_clips(source, args, width, height)
+        clips += part * (repeat if source != "synthetic" and len(sources) > 1 else 1)
+    if len(sources) > 1:
+        _check_one_camera(clips, width, height)
+    return clips
+
+
+def _source_clips(source: str, args: argparse.Namespace, width: int, height: int) -> list:
+    if source == "synthetic":
         motions = [m.strip() for m in args.motions.split(",") if m.strip()]
         return synthetic_clips(motions, parse_int_list(args.seeds), args.frames, width, height,
                                nominal_error=args.nominal_error, pitch_roll=args.pitch_roll,
                                camera_model=getattr(args, "camera_model", None) or "pinhole")
-    if args.data == "kitti":
+    if source == "kitti":
         from selfcal_ros.train.kitti_source import kitti_clips
 
         if not args.kitti_root:
             raise UserError("--data kitti needs --kitti-root DIR")
         return kitti_clips(args.kitti_root, args.split, part="train")
-    if args.data == "bag":
-        if not args.bags:
-            raise UserError("--data bag needs --bags BAG [BAG ...]")
-        return bag_clips(args.bags, width, height, max_gap_s=args.max_gap,
-                         camera_model=getattr(args, "camera_model", None) or "pinhole")
-    raise UserError(f"unknown --data {args.data!r}")
+    if not args.bags:
+        raise UserError("--data bag needs --bags BAG [BAG ...]")
+    return bag_clips(args.bags, width, height, max_gap_s=args.max_gap,
+                     camera_model=getattr(args, "camera_model", None) or "pinhole")
+
+
+def _check_one_camera(clips: list, width: int, height: int, tol: float = 0.02) -> None:
+    """Mixed sources share the one K of the IntrinsicNet: their claimed cameras, at the network size, must agree
+    within `tol` of the focal (in every parameter, as a fraction of fx)."""
+    cams = [c.camera.scaled(width, height) for c in clips if c.camera is not None]
+    if not cams or not isinstance(cams[0], PinholeCamera):
+        return
+    ref = cams[0]
+    for c, cam in zip(clips, cams):
+        worst = max(abs(getattr(cam, k) - getattr(ref, k)) for k in ("fx", "fy", "cx", "cy")) / ref.fx
+        if worst > tol:
+            raise UserError(f"mixed --data: clip {c.name} has a K {100 * worst:.1f} % of the focal away from "
+                            f"{clips[0].name}'s; one K is trained for all clips, so mix only sources of one camera")
 
 
 def choose_nominal(args: argparse.Namespace, dataset: TripletDataset, clips: list) -> PinholeCamera | None:
@@ -159,8 +197,11 @@ def build(args: argparse.Namespace, ctx: DistContext):
     if (args.steps is None) == (args.epochs is None):
         raise UserError("give exactly one of --steps or --epochs")
     uses_true_depth = args.gt_depth or args.depth_supervision > 0
-    if uses_true_depth and args.data != "synthetic":
-        raise UserError("--gt-depth and --depth-supervision need --data synthetic (the only source with exact depth)")
+    sources = parse_sources(args.data)
+    if args.gt_depth and sources != ("synthetic",):
+        raise UserError("--gt-depth needs --data synthetic alone (the only source with exact depth)")
+    if args.depth_supervision > 0 and "synthetic" not in sources:
+        raise UserError("--depth-supervision needs synthetic data (the only source with exact depth)")
     torch.manual_seed(args.seed)  # same initial weights on every rank and every rerun
     fill_architecture(args)
     config = model_config(args)

@@ -11,9 +11,13 @@ import torch
 
 
 def scale_invariant_log_error(pred: torch.Tensor, gt: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
-    """pred, gt (B, 1, H, W) positive depths -> scalar: mean over images of std_pixels(log pred - log gt)."""
+    """pred, gt (B, 1, H, W) positive depths -> scalar: mean over images of std_pixels(log pred - log gt).
+    An image whose gt is all zero (a real clip among synthetic ones: no depth) is left out; none left -> 0."""
+    has = gt.flatten(1).amax(dim=1) > 0
     d = torch.log(pred.float().clamp(min=eps)) - torch.log(gt.float().clamp(min=eps))  # fp32 under autocast too
-    d = d.flatten(1)
+    d = d.flatten(1)[has]
+    if len(d) == 0:
+        return pred.sum() * 0.0
     return torch.sqrt(d.var(dim=1, unbiased=False) + 1e-8).mean()
 
 
