@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from measure import bench_publisher  # noqa: E402
+from measure import bench_publisher, write_results  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -101,9 +101,17 @@ def bench_decode(n: int = 200) -> dict:
     return out
 
 
-def bench_latency(model: str, rates: list[float], seconds: float) -> dict:
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds a process has used so far (/proc/PID/stat)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def bench_latency(model: str, rates: list[float], seconds: float, transport: str = "") -> dict:
     """Node in its own process; this process publishes moving 1242x375 rgb8 images + camera_info at each rate
-    and reads the node's own callback timing and drop counters from /diagnostics."""
+    and reads the node's own callback timing and drop counters from /diagnostics. transport: Fast DDS's
+    FASTDDS_BUILTIN_TRANSPORTS for both processes ("" = its default, SHM + UDPv4); also the node's CPU seconds
+    per second of input."""
     import rclpy
     from sensor_msgs.msg import CameraInfo, Image
 
@@ -114,6 +122,11 @@ def bench_latency(model: str, rates: list[float], seconds: float) -> dict:
     for rate in rates:
         with tempfile.TemporaryDirectory() as tmp:
             env = dict(os.environ, HOME=tmp, ROS_DOMAIN_ID=str(60 + int(rate)), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+            env.pop("FASTDDS_BUILTIN_TRANSPORTS", None)
+            if transport:
+                env["FASTDDS_BUILTIN_TRANSPORTS"] = transport
+            os.environ.pop("FASTDDS_BUILTIN_TRANSPORTS", None)
+            os.environ.update({k: v for k, v in env.items() if k == "FASTDDS_BUILTIN_TRANSPORTS"})
             cmd = [str(BIN / "recalibrator"), "--ros-args", "--params-file", str(REPO / "launch_configs" / "synthetic.yaml"),
                    "-p", "device:=cpu", "-p", f"calibration_file:={tmp}/c.yaml", "-p", "diagnostics_period_s:=0.5"]
             if model:
@@ -129,7 +142,7 @@ def bench_latency(model: str, rates: list[float], seconds: float) -> dict:
             info = CameraInfo(width=1242, height=375, distortion_model="plumb_bob", d=[0.0] * 5,
                               k=list(K.ravel()), r=[1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0],
                               p=[K[0, 0], 0, K[0, 2], 0, 0, K[1, 1], K[1, 2], 0, 0, 0, 1, 0])
-            sent, t0 = 0, time.monotonic()
+            sent, t0, cpu0 = 0, time.monotonic(), _cpu_s(node.pid)
             period = 1.0 / rate
             rounds_start = None
             while time.monotonic() - t0 < seconds:
@@ -145,6 +158,7 @@ def bench_latency(model: str, rates: list[float], seconds: float) -> dict:
                     rounds_start = time.monotonic() - t0
                 while time.monotonic() < t0 + sent * period:
                     rclpy.spin_once(pub_node, timeout_sec=max(0.0, t0 + sent * period - time.monotonic()))
+            cpu_share = (_cpu_s(node.pid) - cpu0) / (time.monotonic() - t0)
             end = time.monotonic() + 2.0
             while time.monotonic() < end:
                 rclpy.spin_once(pub_node, timeout_sec=0.1)
@@ -159,7 +173,8 @@ def bench_latency(model: str, rates: list[float], seconds: float) -> dict:
                    "callback_ms_p99": float(diag.get("callback_ms_p99", "nan")),
                    "decode_ms_median": float(diag.get("decode_ms_median", "nan")),
                    "decode_ms_p99": float(diag.get("decode_ms_p99", "nan")),
-                   "first_round_s": rounds_start}
+                   "first_round_s": rounds_start, "transport": transport or "default (SHM + UDPv4)",
+                   "node_cpu_s_per_s": round(cpu_share, 3)}
             res["lost_before_node"] = sent - res["received"] - res["dropped_queue"]
             print(f"latency: {res}", flush=True)
             results[f"{int(rate)}hz"] = res
@@ -202,6 +217,9 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--rates", default="10,30")
     ap.add_argument("--out", default=str(REPO / "bench" / "results" / "node.json"))
+    ap.add_argument("--transports", default=",SHM,LARGE_DATA,UDPv4",
+                    help="transport part: FASTDDS_BUILTIN_TRANSPORTS values, comma-separated ('' = default)")
+    ap.add_argument("--transport-out", default=str(REPO / "bench" / "results" / "transport.json"))
     args = ap.parse_args()
     import torch
 
@@ -220,6 +238,11 @@ def main() -> int:
                                "decode_1242x375": bench_decode(),
                                "node": bench_latency(args.model, [float(r) for r in args.rates.split(",")],
                                                      args.latency_seconds)}
+    if "transport" in parts:       # where the frames are lost: each Fast DDS builtin transport mode, one run
+        runs = {t or "default": bench_latency(args.model, [float(r) for r in args.rates.split(",")],
+                                              args.latency_seconds, t) for t in args.transports.split(",")}
+        write_results(args.transport_out, "bench/bench_node.py", model=args.model or "bundled default",
+                      qos="publisher and node subscription: sensor_data (best effort, keep last 5)", runs=runs)
     if "rss" in parts:
         results["rss"] = {**meta, **bench_rss(args.model, args.rss_frames)}
     out.parent.mkdir(parents=True, exist_ok=True)

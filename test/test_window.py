@@ -102,8 +102,12 @@ def test_a_patch_that_moves_on_its_own_is_rejected(turns):
 
 
 def _params(tmp: Path, base: str = "synthetic.yaml") -> Path:
+    """The launch config `base` with the window estimator, and the learned path off: these replays test the
+    geometry, and the learned steps cost ~20 s a replay. Its on/off replays published the same K on every seed
+    (bench/results/learned.json); test_replay.py and test_learned.py replay with it on."""
     doc = yaml.safe_load((REPO / "launch_configs" / base).read_text())
     doc["recalibrator"]["ros__parameters"]["estimator"] = "window"
+    doc["recalibrator"]["ros__parameters"]["learn_online"] = False
     out = tmp / "window.yaml"
     out.write_text(yaml.safe_dump(doc))
     return out
