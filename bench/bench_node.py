@@ -107,11 +107,13 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def bench_latency(model: str, rates: list[float], seconds: float, transport: str = "") -> dict:
+def bench_latency(model: str, rates: list[float], seconds: float, transport: str = "", reliable: bool = False
+                  ) -> dict:
     """Node in its own process; this process publishes moving 1242x375 rgb8 images + camera_info at each rate
     and reads the node's own callback timing and drop counters from /diagnostics. transport: Fast DDS's
-    FASTDDS_BUILTIN_TRANSPORTS for both processes ("" = its default, SHM + UDPv4); also the node's CPU seconds
-    per second of input."""
+    FASTDDS_BUILTIN_TRANSPORTS for both processes ("" = its default, SHM + UDPv4; a transport mode replaces the
+    localhost-only discovery range, which overrides it); reliable: the images published reliable (the node's
+    `image_reliability: auto` then subscribes reliable). Also the node's CPU seconds per second of input."""
     import rclpy
     from sensor_msgs.msg import CameraInfo, Image
 
@@ -125,8 +127,12 @@ def bench_latency(model: str, rates: list[float], seconds: float, transport: str
             env.pop("FASTDDS_BUILTIN_TRANSPORTS", None)
             if transport:
                 env["FASTDDS_BUILTIN_TRANSPORTS"] = transport
+                env.pop("ROS_AUTOMATIC_DISCOVERY_RANGE")    # LOCALHOST configures the transports itself
             os.environ.pop("FASTDDS_BUILTIN_TRANSPORTS", None)
-            os.environ.update({k: v for k, v in env.items() if k == "FASTDDS_BUILTIN_TRANSPORTS"})
+            for k in ("FASTDDS_BUILTIN_TRANSPORTS", "ROS_AUTOMATIC_DISCOVERY_RANGE"):
+                os.environ.pop(k, None)
+                if k in env:
+                    os.environ[k] = env[k]
             cmd = [str(BIN / "recalibrator"), "--ros-args", "--params-file", str(REPO / "launch_configs" / "synthetic.yaml"),
                    "-p", "device:=cpu", "-p", f"calibration_file:={tmp}/c.yaml", "-p", "diagnostics_period_s:=0.5"]
             if model:
@@ -134,7 +140,7 @@ def bench_latency(model: str, rates: list[float], seconds: float, transport: str
             node = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             os.environ["ROS_DOMAIN_ID"] = env["ROS_DOMAIN_ID"]
             rclpy.init()
-            pub_node, img_pub, info_pub, diag = bench_publisher("bench_publisher")
+            pub_node, img_pub, info_pub, diag = bench_publisher("bench_publisher", reliable)
             deadline = time.monotonic() + 60
             while img_pub.get_subscription_count() == 0 and time.monotonic() < deadline:
                 rclpy.spin_once(pub_node, timeout_sec=0.1)
@@ -174,6 +180,7 @@ def bench_latency(model: str, rates: list[float], seconds: float, transport: str
                    "decode_ms_median": float(diag.get("decode_ms_median", "nan")),
                    "decode_ms_p99": float(diag.get("decode_ms_p99", "nan")),
                    "first_round_s": rounds_start, "transport": transport or "default (SHM + UDPv4)",
+                   "publisher": "reliable" if reliable else "best effort", "node_qos": diag.get("image_qos", ""),
                    "node_cpu_s_per_s": round(cpu_share, 3)}
             res["lost_before_node"] = sent - res["received"] - res["dropped_queue"]
             print(f"latency: {res}", flush=True)
@@ -217,8 +224,9 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--rates", default="10,30")
     ap.add_argument("--out", default=str(REPO / "bench" / "results" / "node.json"))
-    ap.add_argument("--transports", default=",SHM,LARGE_DATA,UDPv4",
-                    help="transport part: FASTDDS_BUILTIN_TRANSPORTS values, comma-separated ('' = default)")
+    ap.add_argument("--transports", default="best_effort:,reliable:,best_effort:LARGE_DATA",
+                    help="transport part: PUBLISHER_QOS:FASTDDS_BUILTIN_TRANSPORTS pairs, comma-separated "
+                    "(best_effort | reliable; an empty transport = Fast DDS's default)")
     ap.add_argument("--transport-out", default=str(REPO / "bench" / "results" / "transport.json"))
     args = ap.parse_args()
     import torch
@@ -238,11 +246,15 @@ def main() -> int:
                                "decode_1242x375": bench_decode(),
                                "node": bench_latency(args.model, [float(r) for r in args.rates.split(",")],
                                                      args.latency_seconds)}
-    if "transport" in parts:       # where the frames are lost: each Fast DDS builtin transport mode, one run
-        runs = {t or "default": bench_latency(args.model, [float(r) for r in args.rates.split(",")],
-                                              args.latency_seconds, t) for t in args.transports.split(",")}
+    if "transport" in parts:       # where the frames are lost: publisher QoS x Fast DDS builtin transports
+        rates = [float(r) for r in args.rates.split(",")]
+        runs = {}
+        for config in args.transports.split(","):
+            reliable, _, transport = config.partition(":")
+            runs[config] = bench_latency(args.model, rates, args.latency_seconds, transport, reliable == "reliable")
         write_results(args.transport_out, "bench/bench_node.py", model=args.model or "bundled default",
-                      qos="publisher and node subscription: sensor_data (best effort, keep last 5)", runs=runs)
+                      node_qos="image_reliability auto (default): best effort, reliable once every publisher is",
+                      runs=runs)
     if "rss" in parts:
         results["rss"] = {**meta, **bench_rss(args.model, args.rss_frames)}
     out.parent.mkdir(parents=True, exist_ok=True)

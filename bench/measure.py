@@ -131,16 +131,18 @@ def write_results(out: str | Path, script: str, **body) -> None:
     print(f"wrote {out}")
 
 
-def bench_publisher(name: str):
+def bench_publisher(name: str, reliable: bool = False):
     """A publisher node for the node benchmarks (rclpy already initialised): (node, image publisher, camera_info
-    publisher, diag), where diag is kept updated with the recalibrator's latest /diagnostics key-values."""
+    publisher, diag), where diag is kept updated with the recalibrator's latest /diagnostics key-values. The images
+    go out with sensor-data QoS (best effort), or reliable (keep last 10) when `reliable`."""
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
-    from rclpy.qos import qos_profile_sensor_data
+    from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
     from sensor_msgs.msg import CameraInfo, Image
 
     node = rclpy.create_node(name)
-    img_pub = node.create_publisher(Image, "/camera/image_raw", qos_profile_sensor_data)
+    img_qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE) if reliable else qos_profile_sensor_data
+    img_pub = node.create_publisher(Image, "/camera/image_raw", img_qos)
     info_pub = node.create_publisher(CameraInfo, "/camera/camera_info", qos_profile_sensor_data)
     diag: dict = {}
     node.create_subscription(DiagnosticArray, "/diagnostics", lambda m: diag.update(

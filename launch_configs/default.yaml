@@ -56,4 +56,5 @@ recalibrator:
     threads: 1
     diagnostics_period_s: 1.0
     queue_size: 8
+    image_reliability: auto
     seed: 0

@@ -37,6 +37,7 @@ from std_srvs.srv import Trigger
 from selfcal_ros.core.gate import HoldReason
 from selfcal_ros.core.keyframes import frame_problem
 from selfcal_ros.errors import UserError
+from selfcal_ros.ros_qos import AdaptiveSubscription
 from selfcal_ros.session import CalibrationStore, FrameQueue, Resumed, default_calibration_file, parse_failpoints
 
 NODE_NAME = "recalibrator"
@@ -46,6 +47,8 @@ INFO_TOPIC = "/camera/camera_info"
 CALIBRATED_TOPIC = "/camera/camera_info_calibrated"
 THREADS = ("ingest", "worker")
 WATCHDOG_PERIOD_S = 0.5
+QOS_CHECK_PERIOD_S = 0.25    # image_reliability auto: how often the publishers' offered QoS is looked at (the frames
+#                              before the switch come best effort: at 1 s, 30 of 600 at 30 Hz were lost)
 BACKOFF_MAX_S = 30.0
 PAUSE_FOR_IMAGES_S = 0.25      # the longest the solver waits between iterations for the image queue to drain
 LOG_REPEAT_S = 60.0          # a repeated warning is logged again at most this often, with a count
@@ -103,6 +106,7 @@ class RecalibratorNode(Node):
         self._threads: dict[str, threading.Thread] = {}
         self._last_tick: float | None = None
         self.queue = FrameQueue(self.params["queue_size"])
+        self.image_subs: list[AdaptiveSubscription] = []
         for n in unknown_overrides(self):
             self._log("warning", f"unknown parameter '{n}' ignored (known: see --print-config)")
 
@@ -117,8 +121,11 @@ class RecalibratorNode(Node):
         self.pub_info = self.create_publisher(CameraInfo, CALIBRATED_TOPIC, latched)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         g = self._guard
-        self.create_subscription(Image, IMAGE_TOPIC, g(self._on_image), qos_profile_sensor_data)
-        self.create_subscription(CompressedImage, COMPRESSED_TOPIC, g(self._on_compressed), qos_profile_sensor_data)
+        mode = self.params["image_reliability"]
+        self.image_subs = [AdaptiveSubscription(self, Image, IMAGE_TOPIC, g(self._on_image), mode),
+                           AdaptiveSubscription(self, CompressedImage, COMPRESSED_TOPIC, g(self._on_compressed), mode)]
+        if mode == "auto":
+            self.create_timer(QOS_CHECK_PERIOD_S, g(self._follow_publishers_qos))
         # camera_info drivers publish with either QoS; best effort receives from both.
         self.create_subscription(CameraInfo, INFO_TOPIC, g(self._on_info), qos_profile_sensor_data)
         services = MutuallyExclusiveCallbackGroup()
@@ -337,6 +344,12 @@ class RecalibratorNode(Node):
             with self._lock:
                 self._consecutive[name] = 0
                 self.faults.pop(name, None)
+
+    def _follow_publishers_qos(self) -> None:
+        for sub in self.image_subs:
+            line = sub.update()
+            if line:
+                self._log("info", line)
 
     def _watchdog(self) -> None:
         """On the executor: measures its own lateness (a blocked executor shows here) and restarts dead threads."""
@@ -585,7 +598,8 @@ class RecalibratorNode(Node):
                   "callback_ms_median": f"{np.median(lat):.3f}", "callback_ms_p99": f"{np.percentile(lat, 99):.3f}",
                   "callback_ms_max": f"{np.max(lat):.3f}",
                   "decode_ms_median": f"{np.median(dec):.3f}", "decode_ms_p99": f"{np.percentile(dec, 99):.3f}",
-                  "executor_lag_ms_p99": f"{np.percentile(lag, 99):.3f}", "executor_lag_ms_max": f"{np.max(lag):.3f}"}
+                  "executor_lag_ms_p99": f"{np.percentile(lag, 99):.3f}", "executor_lag_ms_max": f"{np.max(lag):.3f}",
+                  "image_qos": self.image_subs[0].reliability if self.image_subs else ""}
         if self.published is not None:    # fx .. cy in px; a fisheye's shape or a lens' k1, k2 with more digits
             values.update({k: f"{v:.3f}" if i < 4 else f"{v:.6f}"
                            for i, (k, v) in enumerate(self.published.as_dict().items())})

@@ -123,6 +123,10 @@ PARAMS: tuple[ParamSpec, ...] = (
               0, 256, read_only=True),
     ParamSpec("diagnostics_period_s", 1.0, "Period of /diagnostics messages", 0.05, 60.0),
     ParamSpec("queue_size", 8, "Most decoded frames waiting for the worker (older ones are dropped)", 1, 1000),
+    ParamSpec("image_reliability", "auto", "QoS reliability of the image subscriptions: auto (best effort, which "
+              "matches every publisher, until every publisher offers reliable, then reliable: best-effort 1.4 MB "
+              "frames lose whole samples to one lost fragment), reliable, or best_effort",
+              choices=("auto", "reliable", "best_effort"), read_only=True),
     ParamSpec("seed", 0, "Random seed of the fine-tuning", 0, 2**31 - 1, read_only=True),
 )
 

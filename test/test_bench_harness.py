@@ -185,3 +185,28 @@ def test_freshness_tells_current_from_stale() -> None:
     assert status(first) == ("stale", status(first)[1]) and status(first)[1] > 0
     assert status(None) == ("stale", -1) and status("0" * 40)[0] == "unknown"
     assert "**stale**" in mark("x.json", {}) and mark("x.json", {"commit": head}).endswith("unchanged since)")
+
+
+def test_reliability_md_is_the_rendering_of_its_table_and_the_recorded_run() -> None:
+    """RELIABILITY.md is generated: the fault table (bench/reliability_table.yaml) with each row's result from the
+    recorded run of its tests (bench/results/reliability.json). Every test a row names exists in test/, and a row
+    says pass only when the run passed all of its tests."""
+    import ast
+
+    import reliability
+
+    sections = reliability.table()
+    run = json.loads(reliability.RESULTS.read_text())
+    assert (REPO / "RELIABILITY.md").read_text() == reliability.render(sections, run), \
+        "RELIABILITY.md is not the rendering of its sources: run `python bench/reliability.py`"
+    defined = {f"{p.name}::{n.name}" for p in (REPO / "test").glob("test_*.py")
+               for n in ast.walk(ast.parse(p.read_text())) if isinstance(n, ast.FunctionDef)}
+    named = reliability.row_tests(sections)
+    missing = sorted({t for names in named.values() for t in names} - defined)
+    assert not missing, missing
+    assert all(names for r in (r for s in sections for r in s["rows"]) if not r.get("untestable")
+               for names in [named[r["id"]]])
+    failed = dict(run["outcomes"], **{"test_x.py::test_y": "failed"})
+    row = {"id": "t", "case": "c", "expected": "e", "tests": "`test_x.py::test_y`"}
+    out = reliability.render([{"section": "s", "rows": [row]}], {**run, "outcomes": failed})
+    assert "| t | c | e | `test_x.py::test_y` | **test_y: failed** |" in out

@@ -1,0 +1,151 @@
+"""RELIABILITY.md from the tests' own results: the fault table (`bench/reliability_table.yaml`) with each row's
+result taken from one run of its tests (`bench/results/reliability.json`), inside the prose of
+`bench/reliability_template.md`.
+
+    python bench/reliability.py --run     # run the table's test files (pytest, junit XML), record, render
+    python bench/reliability.py --junit suite.xml --command "..."   # record from a suite run instead
+    python bench/reliability.py           # render from the recorded run only
+
+A row passes when every test it names passed (all parametrised cases); a row whose test failed or did not run
+says so. test_bench_harness.py checks that RELIABILITY.md is exactly this rendering.
+"""
+from __future__ import annotations
+
+import argparse
+import re
+import subprocess
+import sys
+import tempfile
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "bench"))
+from freshness import status  # noqa: E402
+from measure import write_results  # noqa: E402
+
+TABLE = REPO / "bench" / "reliability_table.yaml"
+TEMPLATE = REPO / "bench" / "reliability_template.md"
+RESULTS = REPO / "bench" / "results" / "reliability.json"
+OUT = REPO / "RELIABILITY.md"
+_NAME = re.compile(r"(test_\w+\.py)?::(test_\w+)")
+
+
+def table() -> list[dict]:
+    return yaml.safe_load(TABLE.read_text())
+
+
+def row_tests(sections: list[dict]) -> dict[str, list[str]]:
+    """Row id -> the "file.py::test" names its tests cell gives ('::test' takes the file named before it in the
+    cell; 'same test' repeats the row above)."""
+    out: dict[str, list[str]] = {}
+    prev: list[str] = []
+    for s in sections:
+        for r in s["rows"]:
+            names, file = [], None
+            for f, t in _NAME.findall(r["tests"]):
+                file = f or file
+                names.append(f"{file}::{t}")
+            if r["tests"].startswith("same test"):
+                names = prev + names
+            out[r["id"]] = names
+            prev = names
+    return out
+
+
+def test_files(sections: list[dict]) -> list[str]:
+    return sorted({n.split("::")[0] for names in row_tests(sections).values() for n in names})
+
+
+def run_tests(files: list[str]) -> dict[str, str]:
+    """pytest over `files` -> outcomes (parse_junit)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        xml = Path(tmp) / "junit.xml"
+        subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", f"--junitxml={xml}",
+                        *(f"test/{f}" for f in files)], cwd=REPO)
+        return parse_junit(xml)
+
+
+def parse_junit(xml: Path) -> dict[str, str]:
+    """A pytest junit XML -> {"file.py::test": "passed" | "failed" | "skipped"}; a parametrised test is failed
+    when any case failed, skipped only when every case was."""
+    out: dict[str, str] = {}
+    rank = {"skipped": 0, "passed": 1, "failed": 2}          # the worst real outcome of its cases wins
+    for case in ET.parse(xml).getroot().iter("testcase"):
+        file = case.get("classname", "").split(".")[-1] + ".py"
+        name = case.get("name", "").split("[")[0]
+        state = ("failed" if case.find("failure") is not None or case.find("error") is not None
+                 else "skipped" if case.find("skipped") is not None else "passed")
+        key = f"{file}::{name}"
+        if rank[state] >= rank[out.get(key, "skipped")]:
+            out[key] = state
+    return out
+
+
+def _result(row: dict, names: list[str], outcomes: dict[str, str]) -> str:
+    if row.get("untestable"):
+        return "not testable here"
+    states = [outcomes.get(n, "not run") for n in names]
+    if not names:
+        return "no test"
+    bad = [f"{n.split('::')[1]}: {s}" for n, s in zip(names, states) if s != "passed"]
+    verdict = "pass" if not bad else "**" + "; ".join(bad) + "**"
+    if row.get("bench") == "load" and not bad:
+        verdict += " (the 600 s run: Load, below)"
+    return verdict
+
+
+def render(sections: list[dict], run: dict) -> str:
+    """The whole RELIABILITY.md from the table, the template and a recorded run."""
+    outcomes = run.get("outcomes", {})
+    tests = row_tests(sections)
+    lines = ["| # | case | expected behaviour | test | result |", "|---|---|---|---|---|"]
+    for s in sections:
+        lines.append(f"| **{s['section']}** | | | | |")
+        for r in s["rows"]:
+            lines.append(f"| {r['id']} | {r['case']} | {r['expected']} | {r['tests']} | "
+                         f"{_result(r, tests[r['id']], outcomes)} |")
+    counts: dict[str, dict[str, int]] = {}
+    for name, state in outcomes.items():
+        c = counts.setdefault(name.split("::")[0], {"passed": 0, "failed": 0, "skipped": 0})
+        c[state] += 1
+    fresh = {"current": "current (selfcal_ros/ unchanged since)", "stale": "stale (selfcal_ros/ changed since)",
+             "unknown": "unknown here (this clone lacks that commit)"}[status(run.get("commit"))[0]]
+    run_lines = ["## Test run", "",
+                 f"Rendered by `python bench/reliability.py` from `bench/results/reliability.json`: "
+                 f"`{run.get('pytest') or run.get('command', '?')}`, {run.get('date', '?')}, {run.get('machine', '?')} "
+                 f"(load average {', '.join(f'{x:.2f}' for x in run.get('loadavg', []))}), commit "
+                 f"`{str(run.get('commit'))[:7]}`: {fresh}. Counts are per test function (all its cases).", "",
+                 "| file | tests | passed | failed | skipped |", "|---|---|---|---|---|"]
+    for f in sorted(counts):
+        c = counts[f]
+        run_lines.append(f"| `{f}` | {sum(c.values())} | {c['passed']} | {c['failed']} | {c['skipped']} |")
+    text = TEMPLATE.read_text().split("\n", 1)[1]      # less the template's own comment line
+    return text.replace("{{table}}", "\n".join(lines)).replace("{{test_run}}", "\n".join(run_lines))
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--run", action="store_true", help="run the table's test files first and record the run")
+    ap.add_argument("--junit", metavar="XML", help="record the outcomes of an existing pytest --junitxml run "
+                    "(e.g. the whole suite's) instead of running; --command says what ran")
+    ap.add_argument("--command", default="", help="with --junit: the pytest command that wrote it")
+    a = ap.parse_args()
+    sections = table()
+    files = test_files(sections)
+    if a.run or a.junit:
+        outcomes = run_tests(files) if a.run else parse_junit(Path(a.junit))
+        outcomes = {k: v for k, v in outcomes.items() if k.split("::")[0] in files}
+        write_results(RESULTS, "bench/reliability.py", files=files, outcomes=outcomes,
+                      **({"pytest": a.command} if a.junit else {}))
+    import json
+
+    OUT.write_text(render(sections, json.loads(RESULTS.read_text())))
+    print(f"wrote {OUT}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
