@@ -97,8 +97,13 @@ def _result(row: dict, names: list[str], outcomes: dict[str, str]) -> str:
     return verdict
 
 
-def render(sections: list[dict], run: dict) -> str:
-    """The whole RELIABILITY.md from the table, the template and a recorded run."""
+FRESH = {"current": "current (selfcal_ros/ unchanged since)", "stale": "stale (selfcal_ros/ changed since)",
+         "unknown": "unknown here (this clone lacks that commit)"}
+
+
+def render(sections: list[dict], run: dict, fresh: str | None = None) -> str:
+    """The whole RELIABILITY.md from the table, the template and a recorded run; `fresh`: one of FRESH's keys
+    (default: the run's commit against the code now)."""
     outcomes = run.get("outcomes", {})
     tests = row_tests(sections)
     lines = ["| # | case | expected behaviour | test | result |", "|---|---|---|---|---|"]
@@ -111,8 +116,7 @@ def render(sections: list[dict], run: dict) -> str:
     for name, state in outcomes.items():
         c = counts.setdefault(name.split("::")[0], {"passed": 0, "failed": 0, "skipped": 0})
         c[state] += 1
-    fresh = {"current": "current (selfcal_ros/ unchanged since)", "stale": "stale (selfcal_ros/ changed since)",
-             "unknown": "unknown here (this clone lacks that commit)"}[status(run.get("commit"))[0]]
+    fresh = FRESH[fresh or status(run.get("commit"))[0]]
     run_lines = ["## Test run", "",
                  f"Rendered by `python bench/reliability.py` from `bench/results/reliability.json`: "
                  f"`{run.get('pytest') or run.get('command', '?')}`, {run.get('date', '?')}, {run.get('machine', '?')} "

@@ -195,10 +195,15 @@ def test_reliability_md_is_the_rendering_of_its_table_and_the_recorded_run() -> 
 
     import reliability
 
+    from freshness import status
+
     sections = reliability.table()
     run = json.loads(reliability.RESULTS.read_text())
-    assert (REPO / "RELIABILITY.md").read_text() == reliability.render(sections, run), \
+    doc = (REPO / "RELIABILITY.md").read_text()
+    shown = next(k for k, v in reliability.FRESH.items() if v in doc)
+    assert doc == reliability.render(sections, run, shown), \
         "RELIABILITY.md is not the rendering of its sources: run `python bench/reliability.py`"
+    assert shown != "current" or status(run["commit"])[0] == "current", "a stale run is shown as current"
     defined = {f"{p.name}::{n.name}" for p in (REPO / "test").glob("test_*.py")
                for n in ast.walk(ast.parse(p.read_text())) if isinstance(n, ast.FunctionDef)}
     named = reliability.row_tests(sections)

@@ -155,7 +155,7 @@ def test_odometry_sequence_converts_with_its_times_and_a_given_nominal(tmp_path)
 def test_bad_odometry_sequences_give_one_clear_line(tmp_path):
     cases = [(_odometry_sequence(tmp_path / "a", times="0.0\n0.1\n"), {}, "2 times for 4 images"),
              (_odometry_sequence(tmp_path / "b", times="0.0\n0.2\n0.1\n0.3\n"), {}, "do not increase"),
-             (_odometry_sequence(tmp_path / "c", times="0.0\nnoon\n"), {}, "not a time"),
+             (_odometry_sequence(tmp_path / "c", times="0.0\nnoon\n"), {}, "not a finite time"),
              (_odometry_sequence(tmp_path / "d"), {"raw": True}, "only rectified"),
              (_odometry_sequence(tmp_path / "e"), {"camera": 1}, "cameras present: image_0, image_2")]
     for seq, kwargs, words in cases:

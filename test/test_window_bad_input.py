@@ -29,7 +29,8 @@ def turns():
 def _calibrator(nominal: PinholeCamera) -> OnlineCalibrator:
     torch.manual_seed(0)
     model = SelfCalModel(ModelConfig(width=320, height=96))
-    cal = OnlineCalibrator(model, nominal, CalibratorConfig(net_width=0, net_height=0))
+    # the learned path off: with random nets it would only cost time (test_learned.py tests it)
+    cal = OnlineCalibrator(model, nominal, CalibratorConfig(net_width=0, net_height=0, learn_online=False))
     assert cal.estimator == "window"                     # the pinhole default
     return cal
 

@@ -148,17 +148,23 @@ def _parse_stamp(line: str) -> int:
     return calendar.timegm((y, mo, d, h, mi, s)) * 10**9 + int(frac)
 
 
-def read_timestamps(path: str | Path) -> np.ndarray:
-    """KITTI timestamps.txt -> (N,) int64 ns. Blank lines are skipped; a malformed line is a UserError."""
+def _read_times(path: str | Path, parse, what: str) -> np.ndarray:
+    """One time per line -> (N,) int64 ns; blank lines skipped, a line `parse` refuses (ValueError) is a
+    UserError naming the file, the line and `what` it should be."""
     out = []
     for i, line in enumerate(Path(path).read_text().splitlines()):
         if not line.strip():
             continue
         try:
-            out.append(_parse_stamp(line))
+            out.append(parse(line))
         except ValueError:
-            raise UserError(f"{path}:{i + 1}: not a KITTI timestamp: {line.strip()[:40]!r}") from None
+            raise UserError(f"{path}:{i + 1}: not {what}: {line.strip()[:40]!r}") from None
     return np.asarray(out, np.int64)
+
+
+def read_timestamps(path: str | Path) -> np.ndarray:
+    """KITTI timestamps.txt -> (N,) int64 ns. Blank lines are skipped; a malformed line is a UserError."""
+    return _read_times(path, _parse_stamp, "a KITTI timestamp")
 
 
 def write_timestamps(path: str | Path, stamps_ns: np.ndarray) -> None:
@@ -197,25 +203,32 @@ def _date_epoch_ns(drive_dir: Path) -> int:
     return FALLBACK_EPOCH_NS
 
 
+def _times_for(path: Path, read, n: int, what: str) -> np.ndarray | None:
+    """The first n times (int64 ns) of a times file read by `read`, None when there is no such file; a file
+    with fewer than n is a UserError."""
+    if not path.is_file():
+        return None
+    t = read(path)
+    if len(t) < n:
+        raise UserError(f"{path}: {len(t)} {what} for {n} images")
+    return t[:n]
+
+
 def is_odometry_sequence(folder: Path) -> bool:
     """True for a KITTI odometry sequence folder (calib.txt beside image_N/), as opposed to a raw drive."""
     return (folder / "calib.txt").is_file() and any(p.is_dir() for p in folder.glob("image_?"))
 
 
+def _seconds_ns(line: str) -> int:
+    t = float(line)
+    if not np.isfinite(t):
+        raise ValueError(line)
+    return round(t * 1e9)
+
+
 def read_odometry_times(path: str | Path) -> np.ndarray:
     """An odometry times.txt (seconds from the start, one per line) -> (N,) int64 ns from the start."""
-    out = []
-    for i, line in enumerate(Path(path).read_text().splitlines()):
-        if not line.strip():
-            continue
-        try:
-            t = float(line)
-        except ValueError:
-            raise UserError(f"{path}:{i + 1}: not a time in seconds: {line.strip()[:40]!r}") from None
-        if not np.isfinite(t):
-            raise UserError(f"{path}:{i + 1}: not a finite time: {line.strip()[:40]!r}")
-        out.append(round(t * 1e9))
-    return np.asarray(out, np.int64)
+    return _read_times(path, _seconds_ns, "a finite time in seconds")
 
 
 def load_odometry_sequence(seq_dir: str | Path, camera: int = 0) -> KittiDrive:
@@ -231,15 +244,11 @@ def load_odometry_sequence(seq_dir: str | Path, camera: int = 0) -> KittiDrive:
     K = projection_K(read_calib(calib_path), f"P{camera}", camera, str(calib_path))
     h, w = load_image(paths[0], camera in (2, 3)).shape[:2]
     times = seq / "times.txt"
-    if times.is_file():
-        rel = read_odometry_times(times)
-        if len(rel) < len(paths):
-            raise UserError(f"{times}: {len(rel)} times for {len(paths)} images")
-        rel = rel[:len(paths)]
-        if np.any(np.diff(rel) <= 0):
-            raise UserError(f"{times}: the times do not increase")
-    else:
+    rel = _times_for(times, read_odometry_times, len(paths), "times")
+    if rel is None:
         rel = np.arange(len(paths), dtype=np.int64) * FRAME_PERIOD_NS
+    elif np.any(np.diff(rel) <= 0):
+        raise UserError(f"{times}: the times do not increase")
     return KittiDrive(seq, camera, paths, FALLBACK_EPOCH_NS + rel, K, w, h, calib_path)
 
 
@@ -276,13 +285,8 @@ def load_drive(drive_dir: str | Path, camera: int = 2, raw: bool = False) -> Kit
     h, w = first.shape[:2]
     if size is not None and size != (w, h):
         K = scale_K(K, size, (w, h))           # images resized after rectification: K follows them
-    ts_file = cam_dir / "timestamps.txt"
-    if ts_file.is_file():
-        stamps = read_timestamps(ts_file)
-        if len(stamps) < len(paths):
-            raise UserError(f"{ts_file}: {len(stamps)} timestamps for {len(paths)} images")
-        stamps = stamps[:len(paths)]
-    else:
+    stamps = _times_for(cam_dir / "timestamps.txt", read_timestamps, len(paths), "timestamps")
+    if stamps is None:
         stamps = _date_epoch_ns(drive) + np.arange(len(paths), dtype=np.int64) * FRAME_PERIOD_NS
     return KittiDrive(drive, camera, paths, stamps, K, w, h, calib_path, d)
 
