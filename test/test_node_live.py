@@ -17,7 +17,7 @@ def test_live_node_publishes_a_better_calibration_at_image_resolution(ros_env, t
     model = Path(os.environ.get("SELFCAL_TEST_MODEL") or default_model_path())
     if not model.is_file():
         pytest.skip(f"model not found at {model}")
-    out = run_cli("demo", "--model", str(model), "--out", str(tmp_path / "demo"), "--frames", "60", "--idle-rounds", "25",
+    out = run_cli("demo", "--model", str(model), "--out", str(tmp_path / "demo"), "--frames", "60", "--idle-rounds", "12",
                   "--timeout", "200", "--json", str(tmp_path / "r.json"), env=ros_env, timeout=300)
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
     r = json.loads((tmp_path / "r.json").read_text())
