@@ -25,7 +25,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from measure import bench_publisher  # noqa: E402
+from measure import bench_publisher, results_header  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -52,7 +52,7 @@ def _num(d: dict, key: str, default: float = float("nan")) -> float:
 
 
 def run(seconds: float, rate: float, width: int, height: int, model: str, node_params: list[str],
-        warmup_frac: float, domain_id: int, window_s: float = 60.0) -> dict:
+        warmup_frac: float, domain_id: int, window_s: float = 60.0, reliable: bool = False) -> dict:
     import numpy as np
     import rclpy
     from sensor_msgs.msg import CameraInfo, Image
@@ -73,7 +73,7 @@ def run(seconds: float, rate: float, width: int, height: int, model: str, node_p
         node = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         os.environ.update(ROS_DOMAIN_ID=env["ROS_DOMAIN_ID"], ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
         rclpy.init(domain_id=domain_id)
-        pub_node, img_pub, info_pub, diag = bench_publisher("bench_load_publisher")
+        pub_node, img_pub, info_pub, diag = bench_publisher("bench_load_publisher", reliable)
         deadline = time.monotonic() + 120
         while img_pub.get_subscription_count() == 0 and time.monotonic() < deadline and node.poll() is None:
             rclpy.spin_once(pub_node, timeout_sec=0.1)
@@ -178,12 +178,14 @@ def main(argv: list[str] | None = None) -> int:
                          "and frame loss the machine and the middleware cause on their own")
     ap.add_argument("--domain-id", type=int, default=90 + os.getpid() % 10)
     ap.add_argument("--out", default=str(REPO / "bench" / "results" / "load.json"))
+    ap.add_argument("--reliable", action="store_true",
+                    help="publish the images reliable (the node's image_reliability auto then subscribes reliable)")
     args = ap.parse_args(argv)
-    meta = {"command": " ".join([Path(sys.executable).name, *sys.argv]), "cpus": os.cpu_count(),
+    meta = {**results_header("bench/bench_load.py"), "cpus": os.cpu_count(),
             "loadavg_start": os.getloadavg(), "model": args.model or "bundled default",
-            "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())}
+            "publisher": "reliable" if args.reliable else "best effort"}
     res = run(args.seconds, args.rate, args.width, args.height, args.model, args.node_param, args.warmup,
-              args.domain_id, args.window)
+              args.domain_id, args.window, args.reliable)
     if args.control:
         ctl = run(args.seconds, args.rate, args.width, args.height, "/nonexistent/model.pt", args.node_param,
                   args.warmup, args.domain_id, args.window)
