@@ -12,6 +12,7 @@ says so. test_bench_harness.py checks that RELIABILITY.md is exactly this render
 from __future__ import annotations
 
 import argparse
+import json
 import re
 import subprocess
 import sys
@@ -84,7 +85,7 @@ def parse_junit(xml: Path) -> dict[str, str]:
     return out
 
 
-def _result(row: dict, names: list[str], outcomes: dict[str, str]) -> str:
+def _result(row: dict, names: list[str], outcomes: dict[str, str], load_goals: dict | None = None) -> str:
     if row.get("untestable"):
         return "not testable here"
     states = [outcomes.get(n, "not run") for n in names]
@@ -92,8 +93,10 @@ def _result(row: dict, names: list[str], outcomes: dict[str, str]) -> str:
         return "no test"
     bad = [f"{n.split('::')[1]}: {s}" for n, s in zip(names, states) if s != "passed"]
     verdict = "pass" if not bad else "**" + "; ".join(bad) + "**"
-    if row.get("bench") == "load" and not bad:
-        verdict += " (the 600 s run: Load, below)"
+    if row.get("bench") == "load" and load_goals is not None:
+        missed = [k for k, v in load_goals.items() if not v]
+        verdict += (" (the long run, Load below: every goal met)" if not missed
+                    else f" (the long run, Load below: **{', '.join(missed)} missed**)")
     return verdict
 
 
@@ -106,12 +109,13 @@ def render(sections: list[dict], run: dict, fresh: str | None = None) -> str:
     (default: the run's commit against the code now)."""
     outcomes = run.get("outcomes", {})
     tests = row_tests(sections)
+    goals = json.loads(LOAD.read_text()).get("goals", {}) if LOAD.is_file() else None
     lines = ["| # | case | expected behaviour | test | result |", "|---|---|---|---|---|"]
     for s in sections:
         lines.append(f"| **{s['section']}** | | | | |")
         for r in s["rows"]:
             lines.append(f"| {r['id']} | {r['case']} | {r['expected']} | {r['tests']} | "
-                         f"{_result(r, tests[r['id']], outcomes)} |")
+                         f"{_result(r, tests[r['id']], outcomes, goals)} |")
     counts: dict[str, dict[str, int]] = {}
     for name, state in outcomes.items():
         c = counts.setdefault(name.split("::")[0], {"passed": 0, "failed": 0, "skipped": 0})
@@ -127,7 +131,45 @@ def render(sections: list[dict], run: dict, fresh: str | None = None) -> str:
         c = counts[f]
         run_lines.append(f"| `{f}` | {sum(c.values())} | {c['passed']} | {c['failed']} | {c['skipped']} |")
     text = TEMPLATE.read_text().split("\n", 1)[1]      # less the template's own comment line
-    return text.replace("{{table}}", "\n".join(lines)).replace("{{test_run}}", "\n".join(run_lines))
+    load = load_section(json.loads(LOAD.read_text())) if "{{load}}" in text else ""
+    return (text.replace("{{table}}", "\n".join(lines)).replace("{{test_run}}", "\n".join(run_lines))
+            .replace("{{load}}", load))
+
+
+LOAD = REPO / "bench" / "results" / "load.json"
+
+
+def load_section(d: dict) -> str:
+    """The Load section's run line and table from bench/results/load.json (bench/bench_load.py)."""
+    fresh = FRESH[status(d.get("commit"))[0]]
+    sent, got = d["sent"], d["received"]
+    peaks = ", ".join(f"{x:.0f}" for x in d.get("rss_window_peaks_mb", []))
+    goals = d.get("goals", {})
+    rows = [
+        ("publisher QoS / the node's image_reliability", f"{d.get('publisher', 'best effort')} / auto"),
+        ("frames sent / received by the node", f"{sent} / {got}"),
+        ("lost before the node (middleware)", f"{d['lost_before_node']} ({100 * d['lost_before_node'] / sent:.0f} %)"),
+        ("dropped by the node's queue (oldest first)", f"{d['dropped_queue']}"),
+        ("queue high-water mark / bound", f"{d['queue_peak']} / {d['queue_size']}"),
+        ("triplet buffer", f"{d['buffer']}"),
+        ("frames into the calibrator / keyframes / rounds / steps",
+         f"{d['calibrator_frames']} / {d['keyframes']} / {d['rounds']} / {d['steps']}"),
+        ("image callback, median / p99 / max",
+         f"{d['callback_ms_median']:.3f} / {d['callback_ms_p99']:.3f} / {d['callback_ms_max']:.1f} ms"),
+        ("executor lag (watchdog lateness), p99 / max", f"{d['executor_lag_ms_p99']:.0f} / {d['executor_lag_ms_max']:.0f} ms"),
+        (f"RSS after {d.get('warmup_s', 0):.0f} s of warm-up, end", f"{d['rss_after_warmup_mb']:.0f}, {d['rss_end_mb']:.0f} MB"),
+        (f"RSS peak per {d.get('rss_window_s', 60)} s window after warm-up",
+         f"{peaks} MB (growth {d['rss_peak_growth_after_warmup_pct']:+.2f} %)"),
+        ("thread faults / restarts", f"{d.get('fault') or 0} / {d.get('worker_restarts', 0) + d.get('ingest_restarts', 0)}"),
+        ("node alive at the end; final state", f"{d['node_alive_at_end']}; {d.get('state', '?')}"),
+        ("goals (bench_load.py)", ", ".join(f"{k} {'yes' if v else '**no**'}" for k, v in goals.items())),
+    ]
+    head = (f"Command: `{d.get('command', '?')}`, {d.get('date', '?')}, commit `{str(d.get('commit'))[:7]}`: {fresh}; "
+            f"{d.get('machine', '')}, 1-min load average {d['loadavg_start'][0]:.1f} at the start and "
+            f"{d['loadavg_end'][0]:.1f} at the end; the {d.get('model', 'bundled')} model, "
+            f"{d['width']}x{d['height']} rgb8 at {d['rate_hz']:.0f} Hz for {d['seconds']:.0f} s.")
+    return "\n".join([head, "", f"| | {d['seconds']:.0f} s, fine-tuning |", "|---|---|",
+                      *(f"| {a} | {b} |" for a, b in rows)])
 
 
 def main() -> int:
@@ -144,8 +186,6 @@ def main() -> int:
         outcomes = {k: v for k, v in outcomes.items() if k.split("::")[0] in files}
         write_results(RESULTS, "bench/reliability.py", files=files, outcomes=outcomes,
                       **({"pytest": a.command} if a.junit else {}))
-    import json
-
     OUT.write_text(render(sections, json.loads(RESULTS.read_text())))
     print(f"wrote {OUT}")
     return 0

@@ -114,3 +114,25 @@ def test_a_cut_where_every_track_dies_restarts_the_window_with_a_reason(turns):
     assert restarted and all(not e.accepted and e.decision.code == HoldReason.NO_EVIDENCE for e in restarted)
     assert ests[-1].stamp > restarted[0].stamp                 # later rounds ran on the new scene
     _never_worse(cal, PinholeCamera.from_K(turns.K, W, H), nominal, ests)
+
+
+def test_keyframes_faster_than_rounds_keep_a_bounded_backlog(turns):
+    """Keyframes arriving faster than rounds (the node at 30 Hz of 1242x375 from a reliable camera once held 7000
+    and was killed at 23 GB): at most `window` wait, the newest; the next round tracks them and still solves."""
+    from selfcal_ros.core.calib.window_estimator import Evidence, WindowEstimator
+    from selfcal_ros.core.keyframes import Keyframe
+
+    est = WindowEstimator(window=16)
+    images = turns.images
+    for i in range(3 * len(images)):                     # every frame three times over, no round in between
+        im = images[i % len(images)]
+        net = torch.from_numpy(cv2.resize(im, (320, 96))).permute(2, 0, 1).float() / 255
+        est.push(Keyframe(i, 0.1 * i, net, grey=cv2.cvtColor(im, cv2.COLOR_RGB2GRAY)))
+        assert len(est._pending) <= 16
+    kept = [k.index for k in est._pending]
+    assert kept == list(range(3 * len(images) - 16, 3 * len(images)))
+    K = turns.K_nominal
+    out = est.run_round(PinholeCamera(W, H, K[0, 0], K[1, 1], K[0, 2], K[1, 2]),
+                        lambda x: torch.full((len(x), 1, x.shape[2], x.shape[3]), 15.0))
+    assert not est._pending and len(est.tracker.frames) == 16
+    assert isinstance(out, Evidence), out

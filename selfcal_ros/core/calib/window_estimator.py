@@ -133,8 +133,15 @@ class WindowEstimator:
         return frozenset(self._solvable)
 
     def push(self, kf: Keyframe) -> None:
-        """A new keyframe (needs kf.grey at the tracking size); tracked at the next round, on the worker."""
+        """A new keyframe (needs kf.grey at the tracking size); tracked at the next round, on the worker.
+
+        At most the newest `window` wait: the window keeps no more, so older ones would only be tracked to be
+        dropped, and a round slowed by a long backlog lets the next one grow (measured in the node at 30 Hz of
+        1242x375 from a reliable publisher: 7000 keyframes waiting, 23 GB, the node killed). A dropped stretch is
+        a gap the tracker follows across or restarts at, with its reason."""
         self._pending.append(kf)
+        if len(self._pending) > self.window:
+            del self._pending[:len(self._pending) - self.window]
 
     def is_held(self, kf: int) -> bool:
         return self.holdout_every > 0 and kf % self.holdout_every == self.holdout_every - 1
