@@ -109,7 +109,8 @@ def render(sections: list[dict], run: dict, fresh: str | None = None) -> str:
     (default: the run's commit against the code now)."""
     outcomes = run.get("outcomes", {})
     tests = row_tests(sections)
-    goals = json.loads(LOAD.read_text()).get("goals", {}) if LOAD.is_file() else None
+    load = json.loads(LOAD.read_text()) if LOAD.is_file() else None
+    goals = load.get("goals", {}) if load is not None else None
     lines = ["| # | case | expected behaviour | test | result |", "|---|---|---|---|---|"]
     for s in sections:
         lines.append(f"| **{s['section']}** | | | | |")
@@ -131,9 +132,8 @@ def render(sections: list[dict], run: dict, fresh: str | None = None) -> str:
         c = counts[f]
         run_lines.append(f"| `{f}` | {sum(c.values())} | {c['passed']} | {c['failed']} | {c['skipped']} |")
     text = TEMPLATE.read_text().split("\n", 1)[1]      # less the template's own comment line
-    load = load_section(json.loads(LOAD.read_text())) if "{{load}}" in text else ""
     return (text.replace("{{table}}", "\n".join(lines)).replace("{{test_run}}", "\n".join(run_lines))
-            .replace("{{load}}", load))
+            .replace("{{load}}", load_section(load) if load is not None else "(no load run recorded)"))
 
 
 LOAD = REPO / "bench" / "results" / "load.json"
