@@ -1,8 +1,7 @@
 """Replay a bag through the OnlineCalibrator offline (deterministic) -> the DESIGN.md §3 report, and its plot.
 
-Schedule (the node runs rounds as fast as its device allows; a replay needs a fixed one to be deterministic):
-a round after every `keyframes_per_round` new keyframes, then `idle_rounds` rounds on the final buffer, as the
-node does when the stream stops.
+Schedule: `session.RoundSchedule`, not live: a round after every `keyframes_per_round` new keyframes, then
+`idle_rounds` rounds on the final buffer, as the node does when the stream stops.
 
 Fisheye (params camera_model ucm | eucm | ds): the bag's `equidistant` camera_info (nominal and truth) is converted
 to the model (a least-squares fit over the valid field of view); initial / final / truth then carry the native
@@ -17,7 +16,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.camera import PARAM_NAMES, PinholeCamera
 from selfcal_ros.core.distortion import NO_LENS, DistortedPinhole, LensDistortion
 from selfcal_ros.core.fisheye_camera import EQUIDISTANT, FisheyeCamera, camera_from_info
 from selfcal_ros.errors import UserError
@@ -69,6 +68,7 @@ def replay(bag: str | Path, params: dict[str, Any], log: Callable[[str], None] |
 
     from selfcal_ros.data.bags import INFO_TOPIC, TRUTH_TOPIC, bag_damage, read_camera_info, read_frames
     from selfcal_ros.loading import calibrator_from_params
+    from selfcal_ros.session.schedule import RoundSchedule
 
     t_start = time.perf_counter()
     torch.manual_seed(int(params.get("seed", 0)))
@@ -87,7 +87,7 @@ def replay(bag: str | Path, params: dict[str, Any], log: Callable[[str], None] |
     cal = calibrator_from_params(params, nominal, distortion=lens)
     if truth is not None and isinstance(cal.nominal, DistortedPinhole):   # refine_distortion: k1, k2 are judged too
         truth = DistortedPinhole.of(truth, LensDistortion.from_camera_info(truth_info) or NO_LENS)
-    per_round, idle = params["keyframes_per_round"], params["idle_rounds"]
+    schedule = RoundSchedule.from_params(params, live=False)
     published: list[dict[str, Any]] = []
     gate: list[dict[str, Any]] = []
     events: list[dict[str, Any]] = []
@@ -116,10 +116,10 @@ def replay(bag: str | Path, params: dict[str, Any], log: Callable[[str], None] |
                 log(note)
         if not published:  # what the node publishes at start-up: the nominal, at the image size
             published.append({"t": t, **cal.published.as_dict(), "confidence": 0.0})
-        if kept and cal.ready() and cal.keyframes_since_round >= per_round:
+        if kept and schedule.due(cal):
             run(t)
     t_end = 0.0 if t0 is None else frame.stamp - t0
-    for _ in range(idle):
+    for _ in range(schedule.idle_rounds):
         if not cal.ready():
             break
         run(t_end)
@@ -180,7 +180,7 @@ def plot_report(report: dict[str, Any], path: str | Path) -> None:
     fig, axes = plt.subplots(4, 1, figsize=(9, 9), sharex=True)
     gate, pub = report["gate"], report["published"]
     t_end = max([g["t"] for g in gate] + [p["t"] for p in pub] + [1.0])
-    for ax, name in zip(axes, ("fx", "fy", "cx", "cy")):
+    for ax, name in zip(axes, PARAM_NAMES):
         if gate:
             ax.plot([g["t"] for g in gate], [g["candidate"][name] for g in gate], ".-", color="tab:blue",
                     lw=0.8, ms=3, label="candidate")

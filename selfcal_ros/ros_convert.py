@@ -1,15 +1,8 @@
 """rclpy message <-> plain data: CameraInfo dicts (contract field names) and stamps. Only the node imports this."""
 from __future__ import annotations
 
-from typing import Any
-
 from builtin_interfaces.msg import Time
 from sensor_msgs.msg import CameraInfo
-
-
-def stamp_to_sec(stamp: Any) -> float:
-    """builtin_interfaces/Time -> seconds."""
-    return int(stamp.sec) + int(stamp.nanosec) * 1e-9
 
 
 def sec_to_stamp(t: float) -> Time:

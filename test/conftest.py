@@ -16,15 +16,19 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 REPO = Path(__file__).resolve().parents[1]
 SHARED_KITTI = REPO.parent / "shared" / "data" / "kitti_raw_2011_09_26_sfnd78"
 BIN = Path(sys.executable).parent
-# Domain ids 1..101 spread by pid so parallel pytest runs on one machine do not cross-talk.
-_domain_ids = itertools.count(1 + (os.getpid() * 7) % 90)
+# Domain ids 1..100 spread by pid so parallel pytest runs on one machine do not cross-talk; under pytest-xdist each
+# of the W workers takes every W-th id, so two tests running at once never share one.
+_WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+_WORKER = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0")[2:] or 0)
+_DOMAINS = 100 - 100 % _WORKERS
+_domain_ids = itertools.count(_WORKER + _WORKERS * ((os.getpid() * 7) % 45), _WORKERS)
 
 
 @pytest.fixture
 def ros_env(tmp_path: Path) -> dict[str, str]:
     """Environment for a ROS process of this test alone: own ROS_DOMAIN_ID, HOME and log dir."""
     env = dict(os.environ)
-    env["ROS_DOMAIN_ID"] = str(next(_domain_ids) % 101 + 1)
+    env["ROS_DOMAIN_ID"] = str(next(_domain_ids) % _DOMAINS + 1)
     env["HOME"] = str(tmp_path / "home")
     env["ROS_LOG_DIR"] = str(tmp_path / "ros_log")
     env["PYTHONUNBUFFERED"] = "1"

@@ -133,12 +133,11 @@ def test_the_node_diagnostics_carry_the_refined_lens_stability_in_rim_pixels(ros
                                          "queue_size": 1000, "refine_distortion": refine})
         try:
             node._on_info(info)
-            idle = 0
             for i, im in enumerate(seq.images):
                 node._on_image(image_msg(im, 1.0 + 0.1 * i))
-                node.ingest_pending()
-                _, idle = node.worker_step(idle)
-            assert node.calibrator.rounds > 0 and node.callback_errors == 0 and node.frame_errors == 0
+                node.session.ingest_pending()
+                node.session.worker_step()
+            assert node.session.calibrator.rounds > 0 and node.session.callback_errors == 0 and node.session.frame_errors == 0
             values[refine] = node.diagnostics_values()[2]
         finally:
             node.destroy_node()

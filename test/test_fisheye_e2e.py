@@ -219,8 +219,8 @@ def test_fisheye_node_publishes_equidistant_with_the_fit_residual_and_persists_n
         assert len(node.sent) == 1
         sent = node.sent[0]
         assert sent.distortion_model == "equidistant" and len(sent.d) == 4
-        assert isinstance(node.nominal, FisheyeCamera) and node.nominal.model == "ds"
-        np.testing.assert_allclose(node.nominal.params, seq.camera_nominal.params, rtol=1e-4, atol=1e-4)
+        assert isinstance(node.session.nominal, FisheyeCamera) and node.session.nominal.model == "ds"
+        np.testing.assert_allclose(node.session.nominal.params, seq.camera_nominal.params, rtol=1e-4, atol=1e-4)
         _, _, values = node.diagnostics_values()
         assert values["camera_model"] == "ds" and values["distortion_model"] == "equidistant"
         assert 0 <= float(values["equidistant_fit_rms_px"]) < 0.5 and float(values["nominal_fit_rms_px"]) < 0.5
@@ -228,10 +228,10 @@ def test_fisheye_node_publishes_equidistant_with_the_fit_residual_and_persists_n
         # Frames flow through the fisheye calibrator: a round runs and reports.
         for i in range(len(seq.images)):
             node._on_image(image_msg(seq.images[i], 1.0 + 0.1 * i))
-        node.ingest_pending()
-        assert node.calibrator is not None and node.calibrator.fisheye and node.calibrator.ready()
-        ran, _ = node.worker_step()
-        assert ran and node.calibrator.rounds == 1 and node.reason
+        node.session.ingest_pending()
+        assert node.session.calibrator is not None and node.session.calibrator.fisheye and node.session.calibrator.ready()
+        ran = node.session.worker_step()
+        assert ran and node.session.calibrator.rounds == 1 and node.session.reason
         # ~/save: a ROS camera_info YAML (equidistant K, D) with the native block beside it.
         res = node._srv_save(Trigger.Request(), Trigger.Response())
         assert res.success, res.message

@@ -178,12 +178,11 @@ def test_the_node_diagnostics_carry_the_learned_K_and_the_network_steps(ros_ctx,
                                      "queue_size": 1000})
     try:
         node._on_info(info_msg(320, 96, K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
-        idle = 0
         for i, im in enumerate(seq.images):
             node._on_image(image_msg(im, 1.0 + 0.1 * i))
-            node.ingest_pending()
-            _, idle = node.worker_step(idle)
-        cal = node.calibrator
+            node.session.ingest_pending()
+            node.session.worker_step()
+        cal = node.session.calibrator
         values = node.diagnostics_values()[2]
     finally:
         node.destroy_node()

@@ -40,17 +40,17 @@ def test_auto_follows_the_publishers_and_frames_arrive_both_ways(ros_ctx, tiny_m
         reliable = cam.create_publisher(Image, IMAGE_TOPIC, QoSProfile(depth=10,
                                                                        reliability=ReliabilityPolicy.RELIABLE))
         _spin_until([node, cam], lambda: sub.reliable, 15, "the subscription turned reliable")
-        assert any("subscribing reliable" in line for _, line in node.recent_log)
+        assert any("subscribing reliable" in line for _, line in node.session.log.recent)
         img = (np.random.default_rng(0).random((48, 64, 3)) * 255).astype(np.uint8)
-        _spin_until([node, cam], lambda: (reliable.publish(image_msg(img, 1.0 + 0.1 * node.received)),
-                                          node.received >= 3)[1], 15, "frames over the reliable subscription")
+        _spin_until([node, cam], lambda: (reliable.publish(image_msg(img, 1.0 + 0.1 * node.session.received)),
+                                          node.session.received >= 3)[1], 15, "frames over the reliable subscription")
         assert reliable.get_subscription_count() == 1
         # a second camera driver with sensor-data QoS: back to best effort, which both writers match
         best_effort = cam.create_publisher(Image, IMAGE_TOPIC, qos_profile_sensor_data)
         _spin_until([node, cam], lambda: not sub.reliable, 15, "the subscription turned best effort")
-        before = node.received
-        _spin_until([node, cam], lambda: (best_effort.publish(image_msg(img, 5.0 + 0.1 * node.received)),
-                                          node.received >= before + 3)[1], 15, "frames from the best-effort one")
+        before = node.session.received
+        _spin_until([node, cam], lambda: (best_effort.publish(image_msg(img, 5.0 + 0.1 * node.session.received)),
+                                          node.session.received >= before + 3)[1], 15, "frames from the best-effort one")
     finally:
         cam.destroy_node()
         node.destroy_node()

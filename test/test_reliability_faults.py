@@ -69,25 +69,25 @@ def test_thread_faults_are_error_then_restarted_and_k_kept(ros_ctx, spinning, ti
         for i, f in enumerate(frames):
             node._on_image(image_msg(f, 1.0 + 0.1 * i))
             if i == 0:
-                wait_for(lambda: node.restarts["ingest"] == 1, 10, what="ingest thread restart")
+                wait_for(lambda: node.session.supervisor.restarts["ingest"] == 1, 10, what="ingest thread restart")
 
         def errored():
             d = node.diagnostics_values()
-            return d if d[0] == b"\x02" and "worker thread failed" in d[1] else None
+            return d if d[0] == 2 and "worker thread failed" in d[1] else None
         level, message, values = wait_for(errored, 30, what="ERROR on /diagnostics from the worker fault")
         assert "RuntimeError: injected fault in round" in message and values["fx"] == f"{SAVED.fx:.3f}"
-        wait_for(lambda: node.calibrator is not None and node.calibrator.rounds >= 1 and not node.faults, 60,
+        wait_for(lambda: node.session.calibrator is not None and node.session.calibrator.rounds >= 1 and not node.session.supervisor.faults, 60,
                  what="recovery")
         level, message, values = node.diagnostics_values()
-        assert level == b"\x00" and values["worker_restarts"] == "2" and values["ingest_restarts"] == "1"
+        assert level == 0 and values["worker_restarts"] == "2" and values["ingest_restarts"] == "1"
         assert {round(m.k[0], 6) for m in node.sent} == {SAVED.fx}          # only ever the last good K
         assert PinholeCamera.load_yaml(calib) == SAVED
-        assert len([x for _, x in node.recent_log if "worker thread failed" in x]) == 2
+        assert len([x for _, x in node.session.log.recent if "worker thread failed" in x]) == 2
     finally:
         node.stop()
         ex.remove_node(node)
         node.destroy_node()
-    assert not any(th.is_alive() for th in node._threads.values())
+    assert not any(th.is_alive() for th in node.session.supervisor.threads.values())
 
 
 def test_an_exception_in_an_executor_callback_does_not_stop_the_node(ros_ctx, spinning, tiny_model,  # noqa: F811
@@ -105,12 +105,12 @@ def test_an_exception_in_an_executor_callback_does_not_stop_the_node(ros_ctx, sp
     ex.add_node(node)
     t.start()
     try:
-        wait_for(lambda: node.callback_errors >= 3, 30, what="guarded callback errors")
-        lags = len(node.lags)
-        wait_for(lambda: len(node.lags) > lags + 2, 30, what="the executor still running timers")
+        wait_for(lambda: node.session.callback_errors >= 3, 30, what="guarded callback errors")
+        lags = len(node.session.supervisor.lags)
+        wait_for(lambda: len(node.session.supervisor.lags) > lags + 2, 30, what="the executor still running timers")
         node._on_info(info_msg(*NOMINAL))
         assert node.sent[-1].k[0] == NOMINAL[2] and t.is_alive()
-        assert len([x for _, x in node.recent_log if "_publish_diagnostics failed: KeyError" in x]) == 1  # throttled
+        assert len([x for _, x in node.session.log.recent if "_publish_diagnostics failed: KeyError" in x]) == 1  # throttled
         res = node._guard(lambda req, resp: 1 / 0)(None, "response")  # a service answers with its response
         assert res == "response"
     finally:
@@ -213,18 +213,17 @@ def test_node_reports_a_diverged_round_and_publishes_nothing(ros_ctx, tiny_model
     try:
         node._on_info(info_msg(*NOMINAL))
         sent = len(node.sent)
-        idle = 0
         for i, f in enumerate(frames):
             node._on_image(image_msg(f, 1.0 + 0.1 * i))
-            node.ingest_pending()
-            _, idle = node.worker_step(idle)
-        assert node.calibrator.rounds >= 1 and node.code is HoldReason.DIVERGED, node.reason
+            node.session.ingest_pending()
+            node.session.worker_step()
+        assert node.session.calibrator.rounds >= 1 and node.session.code is HoldReason.DIVERGED, node.session.reason
         level, message, values = node.diagnostics_values()
-        assert level == b"\x01" and "bundle adjustment diverged" in message and values["hold_reason"] == "diverged"
-        assert int(values["diverged"]) == node.calibrator.rounds      # every round ran off, every one counted
-        assert len(node.sent) == sent and not (tmp_path / "c.yaml").exists() and not node.faults
-        assert node.published.fx == NOMINAL[2]
-        assert len([x for _, x in node.recent_log if "diverged" in x]) == 1    # throttled: logged once
+        assert level == 1 and "bundle adjustment diverged" in message and values["hold_reason"] == "diverged"
+        assert int(values["diverged"]) == node.session.calibrator.rounds      # every round ran off, every one counted
+        assert len(node.sent) == sent and not (tmp_path / "c.yaml").exists() and not node.session.supervisor.faults
+        assert node.session.published.fx == NOMINAL[2]
+        assert len([x for _, x in node.session.log.recent if "diverged" in x]) == 1    # throttled: logged once
     finally:
         node.destroy_node()
 

@@ -34,7 +34,7 @@ def make(ctx, model: Path, calib: Path, **params):
 
 
 def lines(node, text: str) -> list[str]:
-    found = [t for _, t in node.recent_log if text in t]
+    found = [t for _, t in node.session.log.recent if text in t]
     assert all("\n" not in t and "Traceback" not in t for t in found)
     return found
 
@@ -55,7 +55,7 @@ def test_unusable_calibration_file_at_start_is_set_aside(ros_ctx, tiny_model, tm
     calib.write_bytes(content)
     node = make(ros_ctx, tiny_model, calib)
     try:
-        assert node.published is None and node.start_camera is None           # nothing half-read is used
+        assert node.session.published is None and node.session.start_camera is None           # nothing half-read is used
         assert len(lines(node, "calibration file unusable")) == 1
         assert not calib.exists() and (tmp_path / "cal.yaml.corrupt").read_bytes() == content
         node._on_info(info_msg(*NOMINAL))
@@ -74,7 +74,7 @@ def test_interrupted_save_leftovers_are_removed_and_the_file_resumed(ros_ctx, ti
     other.write_bytes(b"not ours")
     node = make(ros_ctx, tiny_model, calib)
     try:
-        assert node.sent[0].k[0] == SAVED.fx and node.state == "resumed"
+        assert node.sent[0].k[0] == SAVED.fx and node.session.state == "resumed"
         assert not stale.exists() and other.exists()
         assert lines(node, "left by a save that was interrupted")
     finally:
@@ -100,12 +100,12 @@ def test_unwritable_calibration_file_is_reported_at_start_and_on_save(ros_ctx, t
     try:
         assert len(lines(node, "cannot be written")) == 1
         level, message, _ = node.diagnostics_values()
-        assert level == b"\x01" and "cannot be written" in message            # WARN on /diagnostics
+        assert level == 1 and "cannot be written" in message            # WARN on /diagnostics
         node._on_info(info_msg(*NOMINAL))
         assert node.sent[-1].k[0] == NOMINAL[2]                               # still published
         res = node._srv_save(None, _Trigger())
         assert not res.success and res.message.startswith("save failed: cannot save calibration to")
-        assert "\n" not in res.message and node.save_errors == 1
+        assert "\n" not in res.message and node.session.save_errors == 1
     finally:
         node.destroy_node()
 
@@ -130,15 +130,15 @@ def test_save_failure_keeps_the_old_file_and_recovers(ros_ctx, tiny_model, tmp_p
             def broken(fd):
                 raise OSError(errno.EIO, "Input/output error")
             monkeypatch.setattr(os, "fsync", broken)
-        assert not node._persist(new)
+        assert not node.session.persist(new)
         assert calib.read_bytes() == before                                   # the last good file is intact
         assert [p.name for p in calib.parent.iterdir()] == ["cal.yaml"]       # no temp file left behind
         level, message, values = node.diagnostics_values()
-        assert level == b"\x01" and values["save_errors"] == "1"
+        assert level == 1 and values["save_errors"] == "1"
         assert ("No space left" if fault == "disk_full" else "Input/output error") in message
         monkeypatch.undo()                                                    # the disk recovers
-        assert node._persist(new) and PinholeCamera.load_yaml(calib) == new
-        assert node.diagnostics_values()[0] == b"\x00" and node.save_error is None
+        assert node.session.persist(new) and PinholeCamera.load_yaml(calib) == new
+        assert node.diagnostics_values()[0] == 0 and node.session.save_error is None
     finally:
         node.destroy_node()
 
@@ -184,9 +184,9 @@ def test_bad_model_file_is_refused_and_the_saved_k_still_served(ros_ctx, tmp_pat
         (line,) = lines(node, "no recalibration:")
         assert ("not found" if kind == "missing" else "is not a selfcal_ros checkpoint") in line
         level, message, _ = node.diagnostics_values()
-        assert level == b"\x02" and message.startswith("no recalibration:")   # ERROR on /diagnostics
+        assert level == 2 and message.startswith("no recalibration:")   # ERROR on /diagnostics
         node._on_info(info_msg(*NOMINAL))
-        assert node.sent[-1].k[0] == SAVED.fx and node.calibrator is None     # nominal does not displace it
+        assert node.sent[-1].k[0] == SAVED.fx and node.session.calibrator is None     # nominal does not displace it
     finally:
         node.destroy_node()
 

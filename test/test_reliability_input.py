@@ -1,6 +1,6 @@
 """Reliability, input rows (RELIABILITY.md): bad or odd images and camera_info through the node's own ingest path.
 
-In-process and synchronous (node.start(threads=False), then `ingest_pending()` / `worker_step()`), so each case is
+In-process and synchronous (node.start(threads=False), then `session.ingest_pending()` / `session.worker_step()`), so each case is
 deterministic and fast; test_node_services.py::test_bad_input_is_logged_and_survived is the live ROS check of
 this group. Every test asserts the node's outcome: what reached the calibrator, what was published, what was
 logged (one line, no traceback)."""
@@ -39,11 +39,11 @@ def node(ros_ctx, tiny_model, tmp_path):  # noqa: F811
 def feed(node, msgs) -> None:
     for m in msgs:
         node._on_image(m)
-    node.ingest_pending()
+    node.session.ingest_pending()
 
 
 def logged(node, text: str) -> list[str]:
-    lines = [t for _, t in node.recent_log if text in t]
+    lines = [t for _, t in node.session.log.recent if text in t]
     assert all("\n" not in t and "Traceback" not in t for t in lines)
     return lines
 
@@ -59,16 +59,16 @@ def start_nominal(node, frames, n: int = 6, t0: float = 1.0) -> None:
 
 def test_unsupported_and_changing_encodings(node, frames):
     start_nominal(node, frames, 2)
-    seen = node.calibrator.frames_seen
+    seen = node.session.calibrator.frames_seen
     yuv = image_msg(frames[2], 2.0)
     yuv.encoding = "yuv422"
     feed(node, [yuv, image_msg(frames[3], 2.1, "bgr8"), image_msg(frames[4], 2.2, "mono8"),
                 image_msg(frames[5], 2.3, "rgb8")])
-    assert node.decode_errors == 1
+    assert node.session.decode_errors == 1
     assert len(logged(node, "unsupported image encoding 'yuv422'")) == 1
-    assert node.calibrator.frames_seen == seen + 3          # bgr8, mono8, rgb8 all used
+    assert node.session.calibrator.frames_seen == seen + 3          # bgr8, mono8, rgb8 all used
     assert logged(node, "image encoding changed rgb8 -> bgr8") and logged(node, "image encoding changed bgr8 -> mono8")
-    assert node.published.fx == NOMINAL[2]
+    assert node.session.published.fx == NOMINAL[2]
 
 
 def test_size_changes_rescale_k_and_other_aspect_is_flagged(node, frames):
@@ -88,7 +88,7 @@ def test_empty_zero_size_and_truncated_images(node, frames):
     from sensor_msgs.msg import CompressedImage
 
     start_nominal(node, frames, 2)
-    seen = node.calibrator.frames_seen
+    seen = node.session.calibrator.frames_seen
     zero_w = image_msg(frames[2], 2.0)
     zero_w.width, zero_w.step, zero_w.data = 0, 0, b""
     zero_h = image_msg(frames[2], 2.1)
@@ -100,11 +100,11 @@ def test_empty_zero_size_and_truncated_images(node, frames):
     feed(node, [zero_w, zero_h, short, narrow])
     for fmt, data in (("jpeg", b""), ("jpeg", b"\xff\xd8 not a jpeg"), ("16UC1; compressedDepth", b"x")):
         node._on_compressed(CompressedImage(format=fmt, data=data))
-    node.ingest_pending()
-    assert node.decode_errors == 7 and node.calibrator.frames_seen == seen
+    node.session.ingest_pending()
+    assert node.session.decode_errors == 7 and node.session.calibrator.frames_seen == seen
     assert logged(node, "empty rgb8 image (0x96)") and logged(node, "do not hold")
     assert logged(node, "cannot decode compressed image") and logged(node, "depth images are not camera images")
-    assert node.published.fx == NOMINAL[2] and node.frame_errors == 0
+    assert node.session.published.fx == NOMINAL[2] and node.session.frame_errors == 0
 
 
 @pytest.mark.parametrize("k, p, why", [
@@ -119,12 +119,12 @@ def test_bad_nominal_camera_info_is_ignored(node, frames, k, p, why):
     if p is not None:
         bad.p = [float(x) for x in p]
     node._on_info(bad)
-    assert node.published is None and node.nominal is None     # nothing wrong is ever published
+    assert node.session.published is None and node.session.nominal is None     # nothing wrong is ever published
     feed(node, [image_msg(frames[0], 1.0)])
-    assert node.calibrator is None and logged(node, "waiting for /camera/camera_info")
+    assert node.session.calibrator is None and logged(node, "waiting for /camera/camera_info")
     start_nominal(node, frames, 2, t0=2.0)                     # a valid nominal afterwards is used
     node._on_info(bad)                                         # and a bad one later does not replace it
-    assert published_fx(node) == [NOMINAL[2]] and node.nominal.fx == NOMINAL[2]
+    assert published_fx(node) == [NOMINAL[2]] and node.session.nominal.fx == NOMINAL[2]
     assert len(logged(node, "ignoring nominal camera_info")) == 1 and logged(node, why)
 
 
@@ -132,12 +132,12 @@ def test_zero_k_with_valid_p_uses_p(node):
     info = info_msg(*NOMINAL)
     info.k = [0.0] * 9
     node._on_info(info)
-    assert node.published.fx == NOMINAL[2] and node.published.cy == NOMINAL[5]
+    assert node.session.published.fx == NOMINAL[2] and node.session.published.cy == NOMINAL[5]
 
 
 def test_timestamps_duplicate_backwards_and_jump(node, frames):
     start_nominal(node, frames, 6)
-    cal = node.calibrator
+    cal = node.session.calibrator
     kf, buf = cal.keyframes, len(cal.buffer)
     feed(node, [image_msg(frames[7], 1.5)])                    # a repeated stamp: ignored
     assert (cal.keyframes, len(cal.buffer)) == (kf, buf)
@@ -153,18 +153,18 @@ def test_timestamps_duplicate_backwards_and_jump(node, frames):
     for t in cal.buffer.triplets:
         s = [f.stamp for f in t.frames]
         assert max(np.diff(s)) <= cal.config.max_time_gap_s
-    assert published_fx(node) == [NOMINAL[2]] and node.frame_errors == 0
+    assert published_fx(node) == [NOMINAL[2]] and node.session.frame_errors == 0
 
 
 def test_black_saturated_and_frozen_frames_never_become_keyframes(node, frames):
     start_nominal(node, frames, 3)
-    cal = node.calibrator
+    cal = node.session.calibrator
     black = np.zeros_like(frames[0])
     white = np.full_like(frames[0], 255)
     glare = frames[3].copy()
     glare[:, : int(0.95 * W)] = 255                            # 95 % clipped: sun straight into the lens
     feed(node, [image_msg(black, 1.3), image_msg(white, 1.4), image_msg(glare, 1.5)])
-    assert node.rejected == 3 and cal.frames_seen == 3
+    assert node.session.rejected == 3 and cal.frames_seen == 3
     assert logged(node, "blank frame") and logged(node, "over/under-exposed frame")
     kf = cal.keyframes
     feed(node, [image_msg(frames[3], 1.6)] + [image_msg(frames[3], 1.7 + 0.1 * i) for i in range(30)])  # frozen
@@ -175,28 +175,28 @@ def test_black_saturated_and_frozen_frames_never_become_keyframes(node, frames):
 
 def test_stationary_vehicle_for_minutes_holds_k_and_stays_bounded(node, frames):
     start_nominal(node, frames, 10)
-    cal = node.calibrator
-    assert all(node.worker_step(i)[0] for i in range(3))
+    cal = node.session.calibrator
+    assert all(node.session.worker_step() for _ in range(3))
     rng = np.random.default_rng(0)
     noisy = [np.clip(frames[9] + rng.normal(0, 2.0, frames[9].shape), 0, 255).astype(np.uint8) for _ in range(60)]
     # three minutes at 30 Hz of one view plus sensor noise, the worker given a chance every second
-    idle, t, sent = 0, 2.0, None
+    t, sent = 2.0, None
     for second in range(180):
         for i in range(30):
             t += 1 / 30
             node._on_image(image_msg(noisy[(30 * second + i) % 60], t))
-        node.ingest_pending()
-        _, idle = node.worker_step(idle)
+        node.session.ingest_pending()
+        node.session.worker_step()
         if second == 10:
             sent, rounds = len(node.sent), cal.rounds
     assert cal.frames_seen == 10 + 180 * 30
     assert cal.keyframes == 10                                 # sensor noise is not motion
     assert rounds <= 3 + node.params["idle_rounds"] and cal.rounds == rounds   # rounds stop on an unchanged buffer
     assert len(node.sent) == sent                              # nothing published for the last 170 s
-    assert len(cal.buffer) <= node.params["buffer_size"] and node.queue.peak <= node.queue.size
+    assert len(cal.buffer) <= node.params["buffer_size"] and node.session.queue.peak <= node.session.queue.size
     level, message, values = node.diagnostics_values()
     assert "no motion for 18" in message and float(values["seconds_since_keyframe"]) > 170
-    assert node.frame_errors == 0 and node.rejected == 0
+    assert node.session.frame_errors == 0 and node.session.rejected == 0
 
 
 def test_a_flood_of_distinct_bad_messages_keeps_the_log_and_memory_bounded(node, frames):
@@ -205,14 +205,14 @@ def test_a_flood_of_distinct_bad_messages_keeps_the_log_and_memory_bounded(node,
         m = image_msg(frames[1], 2.0 + i)
         m.encoding = "yuv" + chr(97 + i % 26) + chr(97 + i // 26)   # 300 distinct unsupported encodings
         node._on_image(m)
-    node.ingest_pending()
-    assert node.decode_errors == 300 and len(node._log_seen) <= 64
-    assert len(node.recent_log) <= node.recent_log.maxlen
+    node.session.ingest_pending()
+    assert node.session.decode_errors == 300 and len(node.session.log.seen) <= 64
+    assert len(node.session.log.recent) <= node.session.log.recent.maxlen
 
 
 def test_an_unexpected_error_on_one_frame_skips_only_that_frame(node, frames, monkeypatch):
     start_nominal(node, frames, 2)
-    cal = node.calibrator
+    cal = node.session.calibrator
     add = cal.add_frame
     calls = {"n": 0}
 
@@ -224,6 +224,6 @@ def test_an_unexpected_error_on_one_frame_skips_only_that_frame(node, frames, mo
 
     monkeypatch.setattr(cal, "add_frame", once)
     feed(node, [image_msg(frames[2 + i], 2.0 + 0.1 * i) for i in range(3)])
-    assert node.frame_errors == 1 and cal.frames_seen == 4
-    assert [lv for lv, t in node.recent_log if "bug on this frame" in t] == ["error"]
-    assert not node.faults and node.published.fx == NOMINAL[2]
+    assert node.session.frame_errors == 1 and cal.frames_seen == 4
+    assert [lv for lv, t in node.session.log.recent if "bug on this frame" in t] == ["error"]
+    assert not node.session.supervisor.faults and node.session.published.fx == NOMINAL[2]

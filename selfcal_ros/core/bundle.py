@@ -23,7 +23,7 @@ from typing import Any, Callable
 import cv2
 import numpy as np
 
-from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.camera import PARAM_NAMES, PinholeCamera
 from selfcal_ros.core.pose_init import MIN_POINTS, pnp_inliers
 
 # (tracks, camera parameters (P,), R (2, 3, 3), t (2, 3), log depth (N,), jac, need) -> r (N, 4), ok (N, 4), and with
@@ -284,7 +284,7 @@ def bundle_adjust(tracks: list[Tracks], camera: Any, free: tuple[str, ...] = ("f
 def _model_of(camera: Any) -> tuple[ResidualFn, tuple[str, ...], dict[str, tuple[float, float]]]:
     """-> (residual function, parameter names, open domain of the shape parameters) for the camera's model."""
     if isinstance(camera, PinholeCamera):
-        return _residuals, ("fx", "fy", "cx", "cy"), {}
+        return _residuals, PARAM_NAMES, {}
     from selfcal_ros.core.bundle_fisheye import model_residuals
 
     m = camera.camera_model

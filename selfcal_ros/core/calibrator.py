@@ -37,6 +37,7 @@ from selfcal_ros.core.bundle import Tracks, bundle_adjust, track_triplet
 from selfcal_ros.core.camera import CameraModel, PinholeCamera, get_camera_model
 from selfcal_ros.core.fisheye_camera import FisheyeCamera, lens_mask_from_max
 from selfcal_ros.core.fisheye_pose import pnp_pose_model, rotation_rates_model
+from selfcal_ros.core.calib.state import CalibrationState
 from selfcal_ros.core.calib.learned import (LearnedEstimate, bundle_rotations, corner_reprojection, disagreement,
                                             learned_sigma, triplet_corners)
 from selfcal_ros.core.calib.window_estimator import NoEvidence, WindowEstimator
@@ -254,7 +255,6 @@ class OnlineCalibrator:
         self._lens: tuple[int, torch.Tensor] | None = None
         for cam in (nominal, start):
             self._check_camera(cam)
-        self.nominal = nominal
         self.estimator = (("bundle" if self.fisheye else "window") if cfg.estimator == "auto" else cfg.estimator)
         if self.estimator not in ("window", "bundle", "photometric"):
             raise UserError(f"estimator must be auto, window, bundle or photometric, got {cfg.estimator!r}")
@@ -268,15 +268,13 @@ class OnlineCalibrator:
                                       aspect_tie=cfg.aspect_tie, refine_distortion=cfg.refine_distortion)
         check_distortion(distortion, self.estimator, cfg.refine_distortion)
         self.window.set_lens(distortion)
-        self.nominal = self._lensed(nominal)
-        self.image_size: tuple[int, int] | None = None  # (width, height) of the incoming images
-        self.published = self._lensed(start) or self.nominal
+        self.state = CalibrationState(self._lensed(nominal), self._lensed(start))
         self._lock = threading.RLock()          # buffer and published K (held briefly)
         self._round_lock = threading.Lock()     # a whole round; reset() waits for the running round to end
         self._events: deque[str] = deque(maxlen=100)
         self.selector = KeyframeSelector(cfg.min_keyframe_motion_px)
         self.buffer = TripletBuffer(cfg.buffer_size, cfg.max_time_gap_s, cfg.holdout_every)
-        self.gate = ConfidenceGate(cfg.gate, self.nominal)
+        self.gate = ConfidenceGate(cfg.gate, self.state)
         self.frames_seen = 0
         self.keyframes = 0
         self.keyframes_since_round = 0
@@ -289,6 +287,20 @@ class OnlineCalibrator:
         self._reset_learning(self.published)
 
     # -- state ---------------------------------------------------------------------------------------------
+    @property
+    def nominal(self) -> Camera:
+        return self.state.nominal
+
+    @property
+    def published(self) -> Camera:
+        """The last accepted K at the image size (read-only: the state's transitions change it)."""
+        return self.state.published
+
+    @property
+    def image_size(self) -> tuple[int, int] | None:
+        """(width, height) of the incoming images, None before the first."""
+        return self.state.image_size
+
     def _check_camera(self, cam: Camera | None) -> None:
         """UserError unless `cam` is of the configured camera model (None passes)."""
         got = "pinhole" if isinstance(cam, PinholeCamera) else getattr(cam, "model", None)
@@ -350,18 +362,14 @@ class OnlineCalibrator:
         """Back to the nominal K (optionally a new one): the learning restarts, the buffer is kept."""
         self._check_camera(nominal)
         with self._round_lock, self._lock:
-            if nominal is not None:
-                self.nominal = self._lensed(nominal)
-            self.gate.nominal = self.nominal
-            self.published = self._at_image_size(self.nominal)
+            self.state.reset(self._lensed(nominal))
             self._reset_learning(self.published)
 
     def set_nominal(self, nominal: Camera) -> None:
         """A new nominal for the plausibility bounds only (the published K and the learning are kept)."""
         self._check_camera(nominal)
         with self._lock:
-            self.nominal = self._lensed(nominal)
-            self.gate.nominal = self.nominal
+            self.state.set_nominal(self._lensed(nominal))
 
     def set_distortion(self, distortion: LensDistortion | None) -> None:
         """The lens D the raw images have, held while K is learned (None: an undistorted or rectified image).
@@ -371,12 +379,14 @@ class OnlineCalibrator:
         with self._lock:        # not the round lock: the window applies a new lens at its next round
             self.window.set_lens(distortion)
             if self.config.refine_distortion:
-                self.nominal = DistortedPinhole.of(self.nominal.pinhole, distortion or NO_LENS)
-                self.gate.nominal = self.nominal
+                self.state.set_nominal(DistortedPinhole.of(self.nominal.pinhole, distortion or NO_LENS))
 
     def set_reference(self, camera: Camera) -> None:
         """An external calibration becomes the published K, the nominal the bounds refer to, and the start."""
-        self.reset(camera)
+        self._check_camera(camera)
+        with self._round_lock, self._lock:
+            self.state.set_reference(self._lensed(camera))
+            self._reset_learning(self.published)
 
     def set_option(self, **values: Any) -> None:
         """Change run-time-safe options (steps_per_round, lr_*, gate thresholds, ...) without losing state."""
@@ -397,11 +407,6 @@ class OnlineCalibrator:
             self.optimizer.param_groups[1]["lr"] = self.config.lr_pose
             if len(self.optimizer.param_groups) > 2:    # a fisheye's shape parameters
                 self.optimizer.param_groups[2]["lr"] = self.config.lr_intrinsics * self.config.lr_shape_scale
-
-    def _at_image_size(self, cam: Camera) -> Camera:
-        if self.image_size is None or (cam.width, cam.height) == self.image_size:
-            return cam
-        return cam.scaled(*self.image_size)
 
     # -- input ---------------------------------------------------------------------------------------------
     def add_frame(self, stamp: float, image: np.ndarray, depth: np.ndarray | None = None,
@@ -425,8 +430,7 @@ class OnlineCalibrator:
                                         "K rescaled, buffer reset")
                     self._clear_buffer()
                 self._lit = None
-                self.image_size = (w, h)
-                self.published = self._at_image_size(self.published)
+                self.state.resize((w, h))
                 self.gate.reset()
             if self._last_stamp is not None and stamp < self._last_stamp:
                 self._events.append(f"timestamp went backwards ({self._last_stamp:.3f} -> {stamp:.3f} s): "
@@ -804,7 +808,7 @@ class OnlineCalibrator:
         with self._lock:
             taken = decision.accepted and self.image_size == size
             if taken:
-                self.published = decision.camera
+                self.state.accept(decision.camera)
             self.rounds += 1
             if taken and learned is not None:
                 self._anchor_learning(decision.camera)
@@ -1131,7 +1135,7 @@ class OnlineCalibrator:
                                     uncertainty)
         with self._lock:
             if decision.accepted and self.image_size == size:  # a size change meanwhile rescaled published
-                self.published = decision.camera
+                self.state.accept(decision.camera)
             self.rounds += 1
             return Estimate(self.rounds, stamp, candidate, raw.scaled(*size), loss,
                             decision.loss_published, decision.loss_candidate, excitation, obs, decision,

@@ -20,6 +20,8 @@ import yaml
 
 from selfcal_ros.errors import UserError
 
+PARAM_NAMES = ("fx", "fy", "cx", "cy")   # the pinhole intrinsics, in this order everywhere
+
 
 class CameraModel(ABC):
     """A camera model: projection of camera-frame points to pixels and back, with a flat parameter vector.
@@ -60,7 +62,7 @@ class PinholeModel(CameraModel):
     """Pinhole without distortion: u = fx x / z + cx, v = fy y / z + cy."""
 
     name = "pinhole"
-    param_names = ("fx", "fy", "cx", "cy")
+    param_names = PARAM_NAMES
 
     def project(self, points: torch.Tensor, params: torch.Tensor, eps: float = 1e-3) -> tuple[torch.Tensor, torch.Tensor]:
         z = points[:, 2:3]
@@ -127,7 +129,7 @@ class PinholeCamera:
             if isinstance(v, bool) or not float(v).is_integer() or int(v) <= 0:
                 raise UserError(f"camera {name} must be a positive integer, got {v!r}")
             object.__setattr__(self, name, int(v))
-        for name in ("fx", "fy", "cx", "cy"):
+        for name in PARAM_NAMES:
             object.__setattr__(self, name, _finite(name, getattr(self, name)))
         if self.fx <= 0 or self.fy <= 0:
             raise UserError(f"camera focal lengths must be > 0, got fx={self.fx} fy={self.fy}")

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import torch
 
-from selfcal_ros.core.camera import CAMERA_MODELS, CameraModel
+from selfcal_ros.core.camera import CAMERA_MODELS, PARAM_NAMES, CameraModel
 
 _EPS = 1e-9
 # Square roots in unproject clamp at _EPS, not 0: sqrt'(0) is infinite, and on the image-domain boundary (or at a
@@ -72,7 +72,7 @@ class UCMModel(FisheyeModel):
     Equivalent to Mei's sphere model with xi = alpha / (1 - alpha) and focal length gamma = f / (1 - alpha)."""
 
     name = "ucm"
-    param_names = ("fx", "fy", "cx", "cy", "alpha")
+    param_names = (*PARAM_NAMES, "alpha")
     shape_names = ("alpha",)
     shape_domain = {"alpha": (0.0, 1.0)}
 
@@ -110,7 +110,7 @@ class EUCMModel(FisheyeModel):
     """Extended UCM (Khomutenko et al. 2016): UCM with d = sqrt(beta (x^2 + y^2) + z^2), beta > 0."""
 
     name = "eucm"
-    param_names = ("fx", "fy", "cx", "cy", "alpha", "beta")
+    param_names = (*PARAM_NAMES, "alpha", "beta")
     shape_names = ("alpha", "beta")
     shape_domain = {"alpha": (0.0, 1.0), "beta": (0.0, float("inf"))}
 

@@ -27,9 +27,9 @@ from dataclasses import dataclass, field
 from enum import Enum
 from typing import Callable
 
-from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.calib.state import CalibrationState
+from selfcal_ros.core.camera import PARAM_NAMES, PinholeCamera
 
-PARAM_NAMES = ("fx", "fy", "cx", "cy")
 
 
 @dataclass(frozen=True)
@@ -131,19 +131,24 @@ def _squash(x: float, half: float) -> float:
 
 @dataclass
 class ConfidenceGate:
+    """state: the calibrator's CalibrationState, read (never written) for the nominal the bounds refer to; a
+    plain camera is taken as a fixed nominal."""
     config: GateConfig
-    nominal: PinholeCamera
+    state: CalibrationState | PinholeCamera
     history: deque = field(default_factory=deque)
 
-    def reset(self, nominal: PinholeCamera | None = None) -> None:
-        """Forget the candidate history (and optionally change the nominal the bounds refer to)."""
-        if nominal is not None:
-            self.nominal = nominal
+    def __post_init__(self) -> None:
+        if not isinstance(self.state, CalibrationState):
+            self.state = CalibrationState(self.state)
+
+    def reset(self) -> None:
+        """Forget the candidate history."""
         self.history.clear()
 
-    def _at_nominal(self, published) -> dict[str, bool]:
+    @staticmethod
+    def _at_nominal(published, nominal) -> dict[str, bool]:
         """Per parameter: whether `published` still holds the nominal's value (the shape parameters together)."""
-        p, n = published.as_dict(), self.nominal.as_dict()
+        p, n = published.as_dict(), nominal.as_dict()
         same = {k: abs(p[k] - n.get(k, math.nan)) <= 1e-9 * max(abs(n.get(k, 1.0)), 1.0) for k in p}
         shape = all(same[k] for k in p if _is_shape(k))
         return {k: shape if _is_shape(k) else same[k] for k in p}
@@ -176,8 +181,7 @@ class ConfidenceGate:
 
         The candidate always enters the stability history, accepted or not."""
         cfg = self.config
-        if published.width != self.nominal.width or published.height != self.nominal.height:
-            self.nominal = self.nominal.scaled(published.width, published.height)
+        nominal = self.state.nominal_at(published.width, published.height)
         if candidate.width != published.width or candidate.height != published.height:
             candidate = candidate.scaled(published.width, published.height)
         self.history.append(candidate)
@@ -187,7 +191,7 @@ class ConfidenceGate:
         obs = (dict(observed) if observed is not None else
                observability(excitation, cfg.min_excitation_deg, cfg.aspect_tie, names_of(published)[len(PARAM_NAMES):]))
         take = dict(obs)
-        at_nominal = self._at_nominal(published)
+        at_nominal = self._at_nominal(published, nominal)
         if sigma_px is not None:    # within noise of the published value: keep it (a change must be evidenced)
             c, p = candidate.as_dict(), published.as_dict()
             k = {n: cfg.departure_sigmas if at_nominal[n] else cfg.min_change_sigmas for n in c}
@@ -227,13 +231,13 @@ class ConfidenceGate:
                           f"{cfg.departure_sigmas:g}), kept" if within else "")
 
         for n in names:
-            dev = _deviation(proposal, self.nominal, n)
+            dev = _deviation(proposal, nominal, n)
             if dev > cfg.max_deviation and _is_shape(n):
                 return hold(HoldReason.IMPLAUSIBLE, f"hold: implausible {n} = {proposal.as_dict()[n]:.4f}, {dev:.3f} off nominal "
-                            f"{self.nominal.as_dict()[n]:.4f} (max {cfg.max_deviation:g})", 0.0)
+                            f"{nominal.as_dict()[n]:.4f} (max {cfg.max_deviation:g})", 0.0)
             if dev > cfg.max_deviation:
                 return hold(HoldReason.IMPLAUSIBLE, f"hold: implausible {n} = {getattr(proposal, n):.1f}, {100 * dev:.0f} % off nominal "
-                            f"{getattr(self.nominal, n):.1f} (max {100 * cfg.max_deviation:.0f} %)", 0.0)
+                            f"{getattr(nominal, n):.1f} (max {100 * cfg.max_deviation:.0f} %)", 0.0)
 
         if len(self.history) < cfg.stable_rounds:
             return hold(HoldReason.COLLECTING, f"hold: collecting rounds for stability ({len(self.history)}/{cfg.stable_rounds})",

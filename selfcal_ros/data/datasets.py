@@ -7,7 +7,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.camera import PARAM_NAMES, PinholeCamera
 from selfcal_ros.data.clips import Clip
 
 # frames (T, 3, H, W) in [0, 1], a seeded Generator -> augmented frames (e.g. selfcal_ros.train.augment.Augment)
@@ -70,7 +70,7 @@ class TripletDataset(Dataset):
             first = cams[0]
             med = {k: float(np.median([c.as_dict()[k] for c in cams])) for k in first.as_dict()}
             return type(first).from_dict(first.model, self.width, self.height, med, first.fov_deg)
-        med = {k: float(np.median([getattr(c, k) for c in cams])) for k in ("fx", "fy", "cx", "cy")}
+        med = {k: float(np.median([getattr(c, k) for c in cams])) for k in PARAM_NAMES}
         return PinholeCamera(self.width, self.height, **med)
 
     def true_camera(self) -> PinholeCamera | None:

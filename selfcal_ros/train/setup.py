@@ -7,7 +7,7 @@ import shlex
 import sys
 from pathlib import Path
 
-from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.camera import PARAM_NAMES, PinholeCamera
 from selfcal_ros.core.model import ModelConfig, SelfCalModel
 from selfcal_ros.data.datasets import TripletDataset
 from selfcal_ros.errors import UserError
@@ -41,7 +41,7 @@ def parse_nominal(text: str | None) -> tuple[dict[str, float], tuple[int, int] |
     if len(v) not in (4, 6):
         raise UserError(f"--nominal must be fx,fy,cx,cy[,width,height], got {len(v)} numbers")
     size = (int(v[4]), int(v[5])) if len(v) == 6 else None
-    return dict(zip(("fx", "fy", "cx", "cy"), v[:4])), size
+    return dict(zip(PARAM_NAMES, v[:4])), size
 
 
 SOURCES = ("synthetic", "kitti", "bag")
@@ -97,7 +97,7 @@ def _check_one_camera(clips: list, width: int, height: int, tol: float = 0.02) -
         return
     ref = cams[0]
     for c, cam in zip(clips, cams):
-        worst = max(abs(getattr(cam, k) - getattr(ref, k)) for k in ("fx", "fy", "cx", "cy")) / ref.fx
+        worst = max(abs(getattr(cam, k) - getattr(ref, k)) for k in PARAM_NAMES) / ref.fx
         if worst > tol:
             raise UserError(f"mixed --data: clip {c.name} has a K {100 * worst:.1f} % of the focal away from "
                             f"{clips[0].name}'s; one K is trained for all clips, so mix only sources of one camera")

@@ -26,6 +26,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import K as KEY_K, L, X
 
+from selfcal_ros.core.calib.quiet import silenced
 from selfcal_ros.core.calib.tracks import FrameTracks, WindowTracker
 from selfcal_ros.core.camera import PinholeCamera
 from selfcal_ros.core.distortion import LENS_PARAMS, LensDistortion
@@ -489,6 +490,7 @@ class WindowBundle:
                for tid, lst in obs.items() for fi, _ in lst]
         return kind.correction(np.array(pcs).reshape(-1, 3), K)
 
+    @silenced
     def solve(self, tracker: WindowTracker, depth_at: DepthAt, train_kf: set[int], free: tuple[str, ...] | None = None
               ) -> WindowResult:
         """One round over the training keyframes of the window; K starts at self.camera (tracking size). Parameters
@@ -642,6 +644,7 @@ class WindowBundle:
                             math.nan, ok=False, reason=reason, diverged=diverged)
 
     # -- the gate's geometric A/B --------------------------------------------------------------------------
+    @silenced
     def held_out_cost(self, tracker: WindowTracker, camera: PinholeCamera, held_kf: set[int], train_kf: set[int],
                       lens: LensDistortion | None = None) -> float:
         """Cross-validated reprojection cost of K = `camera` (tracking size): the training keyframes' poses and
