@@ -120,7 +120,7 @@ def test_the_node_diagnostics_carry_the_refined_lens_stability_in_rim_pixels(ros
     sys.path.insert(0, str(Path(__file__).parent))
     from ros_helper import image_msg, in_process_node, info_msg
 
-    from selfcal_ros.node import LENS_DIAGNOSTICS
+    from selfcal_ros.session.runtime import LENS_DIAGNOSTICS
 
     seq = generate("turns", 24, 0, 320, 96, distortion=LENS)
     K = seq.K

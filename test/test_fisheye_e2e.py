@@ -244,8 +244,8 @@ def test_fisheye_node_publishes_equidistant_with_the_fit_residual_and_persists_n
     # A restart resumes the native camera exactly (not a refit of the equidistant form).
     node2 = in_process_node(ros_ctx, params)
     try:
-        assert node2.published == FisheyeCamera.load_yaml(calib, "ds")
-        np.testing.assert_allclose(node2.published.params, [doc[YAML_KEY]["params"][k] for k in
+        assert node2.session.published == FisheyeCamera.load_yaml(calib, "ds")
+        np.testing.assert_allclose(node2.session.published.params, [doc[YAML_KEY]["params"][k] for k in
                                                             ("fx", "fy", "cx", "cy", "xi", "alpha")], rtol=1e-12)
         assert node2.sent and node2.sent[0].distortion_model == "equidistant"
     finally:

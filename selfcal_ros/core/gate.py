@@ -27,8 +27,8 @@ from dataclasses import dataclass, field
 from enum import Enum
 from typing import Callable
 
-from selfcal_ros.core.calib.state import CalibrationState
-from selfcal_ros.core.camera import PARAM_NAMES, PinholeCamera
+from selfcal_ros.core.calib.state import Camera, CalibrationState
+from selfcal_ros.core.camera import PARAM_NAMES
 
 
 
@@ -71,8 +71,8 @@ class GateDecision:
     accepted: bool
     reason: str
     confidence: float                       # in [0, 1]
-    camera: PinholeCamera                   # what is published after this decision
-    proposal: PinholeCamera                 # candidate with unobservable parameters kept at published values
+    camera: Camera                          # what is published after this decision
+    proposal: Camera                        # candidate with unobservable parameters kept at published values
     observable: dict[str, bool]
     changed: tuple[str, ...] = ()
     loss_candidate: float | None = None     # A/B losses, None when the decision came before the A/B test
@@ -134,7 +134,7 @@ class ConfidenceGate:
     """state: the calibrator's CalibrationState, read (never written) for the nominal the bounds refer to; a
     plain camera is taken as a fixed nominal."""
     config: GateConfig
-    state: CalibrationState | PinholeCamera
+    state: CalibrationState | Camera
     history: deque = field(default_factory=deque)
 
     def __post_init__(self) -> None:
@@ -169,8 +169,8 @@ class ConfidenceGate:
         h = list(self.history)
         return max([0.0] + [_shape_px(a, b) for i, a in enumerate(h) for b in h[i + 1:]])
 
-    def decide(self, candidate: PinholeCamera, published: PinholeCamera, excitation: dict[str, float],
-               loss_fn: Callable[[PinholeCamera], float], uncertainty: dict[str, float] | None = None,
+    def decide(self, candidate: Camera, published: Camera, excitation: dict[str, float],
+               loss_fn: Callable[[Camera], float], uncertainty: dict[str, float] | None = None,
                observed: dict[str, bool] | None = None, sigma_px: dict[str, float] | None = None,
                why: dict[str, str] | None = None) -> GateDecision:
         """One decision per round. `candidate`, `published`: at the image size; loss_fn(camera) -> held-out loss;

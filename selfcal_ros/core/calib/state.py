@@ -12,7 +12,8 @@ from __future__ import annotations
 
 from typing import Any
 
-Camera = Any   # PinholeCamera | DistortedPinhole | FisheyeCamera: anything with width, height and scaled()
+Camera = Any   # PinholeCamera, DistortedPinhole or FisheyeCamera: as_dict(), width, height, scaled(); the gate and
+#               the state take any of them
 
 
 def at_size(cam: Camera, size: tuple[int, int] | None) -> Camera:
