@@ -22,6 +22,7 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from sensor_msgs.srv import SetCameraInfo
 from std_srvs.srv import Trigger
 
+from selfcal_ros.data.bags import COMPRESSED_TOPIC, IMAGE_TOPIC, INFO_TOPIC, decode_compressed, decode_image
 from selfcal_ros.errors import UserError
 from selfcal_ros.params_file import check_params_files
 from selfcal_ros.ros_qos import AdaptiveSubscription
@@ -30,9 +31,6 @@ from selfcal_ros.session.diagnostics import session_status
 from selfcal_ros.session.supervisor import WATCHDOG_PERIOD_S
 
 NODE_NAME = "recalibrator"
-IMAGE_TOPIC = "/camera/image_raw"
-COMPRESSED_TOPIC = "/camera/image_raw/compressed"
-INFO_TOPIC = "/camera/camera_info"
 CALIBRATED_TOPIC = "/camera/camera_info_calibrated"
 QOS_CHECK_PERIOD_S = 0.25    # image_reliability auto: how often the publishers' offered QoS is looked at (the frames
 #                              before the switch come best effort: at 1 s, 30 of 600 at 30 Hz were lost)
@@ -109,13 +107,9 @@ class RecalibratorNode(Node):
 
     # -- callbacks (executor threads; no calibration work here) ----------------------------------------------
     def _on_image(self, msg: Image) -> None:
-        from selfcal_ros.data.bags import decode_image
-
         self.session.enqueue(msg, decode_image)
 
     def _on_compressed(self, msg: CompressedImage) -> None:
-        from selfcal_ros.data.bags import decode_compressed
-
         self.session.enqueue(msg, decode_compressed)
 
     def _on_info(self, msg: CameraInfo) -> None:

@@ -13,6 +13,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from test_node_services import tiny_model  # noqa: E402,F401  (fixture)
 
 from selfcal_ros.core.camera import PinholeCamera  # noqa: E402
+from selfcal_ros.core.gate import HoldReason  # noqa: E402
 from selfcal_ros.params import defaults  # noqa: E402
 from selfcal_ros.session import (CalibrationSession, CalibrationStore, Resumed, RoundSchedule,  # noqa: E402
                                  parse_failpoints)
@@ -108,7 +109,9 @@ def test_a_whole_session_without_ros(tiny_model, tmp_path):  # noqa: F811
     ran = [s.worker_step() for _ in range(3 + params["idle_rounds"])]
     assert ran[0] and not ran[-1] and s.calibrator.rounds == sum(ran)   # the idle rounds end on an unchanged buffer
     level, message, values = session_status(s)
-    assert level in (OK, WARN) and values["rounds"] == str(s.calibrator.rounds) and values["fx"] == "190.000"
+    # 12 frames of a random-weight model observe nothing: an OK hold that keeps the nominal, and says why
+    assert level == OK and s.code is HoldReason.NOT_OBSERVABLE and message.startswith("hold: not observable")
+    assert values["hold_reason"] == "not_observable" and values["rounds"] == str(s.calibrator.rounds) and values["fx"] == "190.000"
     assert s.save() == (True, f"saved {fmt(nominal)} to {tmp_path / 'cal.yaml'}")
     assert (tmp_path / "cal.yaml").is_file()
     ok, text = s.reset()

@@ -37,9 +37,9 @@ from selfcal_ros.core.bundle import Tracks, bundle_adjust, track_triplet
 from selfcal_ros.core.camera import CameraModel, PinholeCamera, get_camera_model
 from selfcal_ros.core.fisheye_camera import FisheyeCamera, lens_mask_from_max
 from selfcal_ros.core.fisheye_pose import pnp_pose_model, rotation_rates_model
-from selfcal_ros.core.calib.state import CalibrationState
 from selfcal_ros.core.calib.learned import (LearnedEstimate, bundle_rotations, corner_reprojection, disagreement,
                                             learned_sigma, triplet_corners)
+from selfcal_ros.core.calib.state import CalibrationState
 from selfcal_ros.core.calib.window_estimator import NoEvidence, WindowEstimator
 from selfcal_ros.core.distortion import NO_LENS, DistortedPinhole, LensDistortion
 from selfcal_ros.core.gate import PARAM_NAMES, ConfidenceGate, GateConfig, GateDecision, HoldReason, observability
@@ -360,10 +360,7 @@ class OnlineCalibrator:
 
     def reset(self, nominal: Camera | None = None) -> None:
         """Back to the nominal K (optionally a new one): the learning restarts, the buffer is kept."""
-        self._check_camera(nominal)
-        with self._round_lock, self._lock:
-            self.state.reset(self._lensed(nominal))
-            self._reset_learning(self.published)
+        self._restart(self.state.reset, nominal)
 
     def set_nominal(self, nominal: Camera) -> None:
         """A new nominal for the plausibility bounds only (the published K and the learning are kept)."""
@@ -383,9 +380,13 @@ class OnlineCalibrator:
 
     def set_reference(self, camera: Camera) -> None:
         """An external calibration becomes the published K, the nominal the bounds refer to, and the start."""
+        self._restart(self.state.set_reference, camera)
+
+    def _restart(self, transition: Callable[[Camera | None], None], camera: Camera | None) -> None:
+        """A state transition that changes where learning starts: after the running round, learning restarts."""
         self._check_camera(camera)
         with self._round_lock, self._lock:
-            self.state.set_reference(self._lensed(camera))
+            transition(self._lensed(camera))
             self._reset_learning(self.published)
 
     def set_option(self, **values: Any) -> None:

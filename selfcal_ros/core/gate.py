@@ -31,7 +31,6 @@ from selfcal_ros.core.calib.state import Camera, CalibrationState
 from selfcal_ros.core.camera import PARAM_NAMES
 
 
-
 @dataclass(frozen=True)
 class GateConfig:
     stable_rounds: int = 3

@@ -18,6 +18,7 @@ from typing import Any, Callable
 
 from selfcal_ros.core.gate import HoldReason
 from selfcal_ros.core.keyframes import frame_problem
+from selfcal_ros.data.bags import INFO_TOPIC
 from selfcal_ros.errors import UserError
 from selfcal_ros.session.frames import FrameQueue
 from selfcal_ros.session.logbook import Logbook, Sink
@@ -27,7 +28,6 @@ from selfcal_ros.session.supervisor import Supervisor
 
 PAUSE_FOR_IMAGES_S = 0.25      # the longest the solver waits between iterations for the image queue to drain
 LENS_DIAGNOSTICS = ("lens_shift_px", "lens_spread_px", "sigma_k1_px")   # refine_distortion: rim px
-INFO_TOPIC = "/camera/camera_info"
 
 Emit = Callable[[dict, "float | None", str], None]   # (CameraInfo plain data, stamp or None for now, frame_id)
 
