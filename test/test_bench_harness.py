@@ -200,7 +200,8 @@ def test_reliability_md_is_the_rendering_of_its_table_and_the_recorded_run() -> 
     sections = reliability.table()
     run = json.loads(reliability.RESULTS.read_text())
     doc = (REPO / "RELIABILITY.md").read_text()
-    shown = next(k for k, v in reliability.FRESH.items() if v in doc)
+    run_line = doc[doc.index("## Test run"):]      # the load section above has a freshness mark of its own
+    shown = next(k for k, v in reliability.FRESH.items() if v in run_line)
     assert doc == reliability.render(sections, run, shown), \
         "RELIABILITY.md is not the rendering of its sources: run `python bench/reliability.py`"
     assert shown != "current" or status(run["commit"])[0] == "current", "a stale run is shown as current"
