@@ -38,7 +38,7 @@ def gemm_flops(device, n: int = 1024, reps: int = 20) -> float:
 
 
 def learned_round_ms(device: str, net: tuple[int, int], rounds: int) -> list[float]:
-    """Wall ms of `rounds` learned rounds (calibrator._learn_round) after two warm-up window rounds."""
+    """Wall ms of `rounds` learned rounds (calibrator.learning.round) after two warm-up window rounds."""
     import torch
 
     from selfcal_ros.core.camera import PinholeCamera
@@ -59,7 +59,7 @@ def learned_round_ms(device: str, net: tuple[int, int], rounds: int) -> list[flo
         if cal.device.type == "cuda":
             torch.cuda.synchronize()
         t0 = time.perf_counter()
-        cal._learn_round(0.0, (640, 192))
+        cal.learning.round(cal.buffer.train(), 0.0, (640, 192))
         if cal.device.type == "cuda":
             torch.cuda.synchronize()
         out.append(1000 * (time.perf_counter() - t0))

@@ -34,10 +34,10 @@ def _error(cam: Camera, truth: Camera) -> dict[str, float]:
 
 def _camera(info: dict, camera_model: str, bag: str | Path) -> Camera:
     """The bag's CameraInfo as a camera of `camera_model` (UserError when they do not fit together)."""
-    if camera_model == "pinhole" and info.get("distortion_model") == EQUIDISTANT:
-        raise UserError(f"{bag}: the camera_info is {EQUIDISTANT} (a fisheye): replay it with camera_model ucm, eucm "
-                        "or ds (--camera-model)")
-    return camera_from_info(info, camera_model)
+    try:
+        return camera_from_info(info, camera_model)
+    except UserError as e:
+        raise UserError(f"{bag}: {e} (--camera-model)") from None
 
 
 def _equidistant(cam: Camera | None) -> dict[str, Any] | None:

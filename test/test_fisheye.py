@@ -206,6 +206,24 @@ def test_conversion_refuses_a_pinhole_camera_info():
         FisheyeCamera("ds", 64, 48, (1.0, 1.0, 2.0))
 
 
+def test_a_fisheye_camera_info_is_refused_for_pinhole_by_the_node_and_the_replay():
+    """One refusal (fisheye_camera.camera_from_info) behind both readers: the session's and the replay's."""
+    from selfcal_ros.core.fisheye_camera import camera_from_info
+    from selfcal_ros.params import defaults
+    from selfcal_ros.replay import _camera
+    from selfcal_ros.session.runtime import CalibrationSession
+
+    info = FisheyeCamera.default("ucm", 64, 48).to_camera_info()
+    with pytest.raises(UserError, match="equidistant .*camera_model is pinhole"):
+        camera_from_info(info, "pinhole")
+    with pytest.raises(UserError, match="^b.mcap: camera_info is equidistant"):
+        _camera(info, "pinhole", "b.mcap")
+    session = CalibrationSession({**defaults(), "camera_model": "pinhole"}, lambda *a: None, lambda *a: None)
+    with pytest.raises(UserError, match="camera_model is pinhole"):
+        session.camera_from_info(info)
+    assert camera_from_info(info, "ucm").model == "ucm"
+
+
 def test_calibration_yaml_keeps_native_parameters_and_reads_as_equidistant(tmp_path):
     from selfcal_ros.core.camera import read_camera_info_yaml
 

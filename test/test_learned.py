@@ -153,12 +153,12 @@ def test_a_disagreeing_learned_focal_holds_an_accept_and_says_why(turned):
     learned = dc_replace(est.learned, camera=PinholeCamera(proposal.width, proposal.height, published.fx * 1.3,
                                                            published.fy * 1.3, published.cx, published.cy),
                          sigma_rel=0.05)
-    held = cal._cross_check(accept, learned, 0.005 * proposal.fx, published)
+    held = cal.learning.cross_check(accept, learned, 0.005 * proposal.fx, published)
     assert not held.accepted and held.code is HoldReason.DISAGREEMENT
     assert held.camera == published and "learned K" in held.reason and "geometric K" in held.reason
     on_its_way = dc_replace(learned, camera=PinholeCamera(proposal.width, proposal.height, published.fx * 0.97,
                                                           published.fy * 0.97, published.cx, published.cy))
-    assert cal._cross_check(accept, on_its_way, 0.005 * proposal.fx, published) is accept
+    assert cal.learning.cross_check(accept, on_its_way, 0.005 * proposal.fx, published) is accept
 
 
 def test_the_node_diagnostics_carry_the_learned_K_and_the_network_steps(ros_ctx, tiny_model, tmp_path):

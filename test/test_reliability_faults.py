@@ -123,6 +123,7 @@ DIVERGE = r"""
 import json, sys
 import torch
 import selfcal_ros.core.calibrator as C
+import selfcal_ros.core.calib.estimators.photometric as P
 from selfcal_ros.core.camera import PinholeCamera
 from selfcal_ros.core.model import ModelConfig, SelfCalModel
 from selfcal_ros.data.synthetic import generate
@@ -133,13 +134,13 @@ seq = generate("turns", frames=12, seed=0, width=320, height=96)
 nominal = PinholeCamera(320, 96, 190.0, 188.0, 160.0, 48.0)
 depth_fn = (lambda x: torch.full_like(x[:, :1], float("nan"))) if mode == "nan_depth" else None
 calls = {"n": 0}
-loss_fn = C.photometric_loss
+loss_fn = P.photometric_loss
 def nan_on_third_step(*a, **k):                     # steps 1, 2 learn; step 3 diverges (first round only)
     calls["n"] += 1
     loss = loss_fn(*a, **k)
     return loss * float("nan") if calls["n"] == 3 else loss
 if mode == "nan_loss":
-    C.photometric_loss = nan_on_third_step
+    P.photometric_loss = nan_on_third_step
 cal = C.OnlineCalibrator(SelfCalModel(ModelConfig(width=64, height=32)), nominal,
                          # the photometric estimator's steps are what nan_loss breaks (the bundle's LM only ever
                          # accepts a finite, lower cost)

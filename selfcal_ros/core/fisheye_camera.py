@@ -237,11 +237,15 @@ def _equidistant_cached(model: str, width: int, height: int, params: tuple[float
 
 
 def camera_from_info(info: dict, camera_model: str, fov_deg: float = DEFAULT_FOV_DEG) -> Any:
-    """The starting camera of `camera_model` from CameraInfo plain data: a PinholeCamera for pinhole (K as is),
-    else the fisheye model fitted to the `equidistant` camera_info (UserError for any other distortion model)."""
+    """The starting camera of `camera_model` from CameraInfo plain data: a PinholeCamera for pinhole (K as is;
+    UserError for an `equidistant` camera_info, a fisheye), else the fisheye model fitted to the `equidistant`
+    camera_info (UserError for any other distortion model)."""
     from selfcal_ros.core.camera import PinholeCamera
 
     if camera_model == "pinhole":
+        if info.get("distortion_model") == EQUIDISTANT:
+            raise UserError(f"camera_info is {EQUIDISTANT} (a fisheye) but camera_model is pinhole; set "
+                            "camera_model ucm, eucm or ds")
         return PinholeCamera.from_camera_info(info)
     get_fisheye_model(camera_model)
     return FisheyeCamera.from_camera_info(info, camera_model, fov_deg)

@@ -173,16 +173,13 @@ class CalibrationSession:
         """CameraInfo plain data -> the camera the calibrator learns: K as a PinholeCamera, or for a fisheye
         camera_model the model fitted to the `equidistant` camera_info (UserError for another distortion model).
         cache: the nominal arrives with every frame, the fit costs ~0.1-1 s: refit only when the message changes."""
-        from selfcal_ros.core.camera import PinholeCamera
-        from selfcal_ros.core.fisheye_camera import EQUIDISTANT, camera_from_info
+        from selfcal_ros.core.fisheye_camera import camera_from_info
 
         model = self.params["camera_model"]
         if model == "pinhole":
-            if info.get("distortion_model") == EQUIDISTANT:
-                raise UserError(f"camera_info is {EQUIDISTANT} (a fisheye) but camera_model is pinhole; set "
-                                "camera_model ucm, eucm or ds")
+            cam = camera_from_info(info, model)
             self.lens(info)               # a D the pinhole path cannot hold is refused here, in one line
-            return PinholeCamera.from_camera_info(info)
+            return cam
         key = (info.get("width"), info.get("height"), info.get("distortion_model"), tuple(info.get("k") or ()),
                tuple(info.get("d") or ()))
         hit = self._info_cache

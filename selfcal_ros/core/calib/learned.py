@@ -1,7 +1,7 @@
 """The learned path's geometric terms: the window's tracked corners and poses turned into losses on the nets.
 
 Online, a round of the window estimator is followed by `learn_steps` gradient steps of the IntrinsicNet and
-the pose decoder (core/calibrator.py, `_learn_round`). Their loss is Monodepth2's photometric loss plus two terms
+the pose decoder (core/calib/learning.py, `OnlineLearning.round`). Their loss is Monodepth2's photometric loss plus two terms
 built here from the geometric front end:
 - a corner reprojection term: each tracked corner of the target keyframe, lifted with the frozen depth net's depth
   and the IntrinsicNet's K, moved by the pose net's motion and projected with the same K, against where the

@@ -1,0 +1,48 @@
+"""The three estimators behind one protocol (core/calib/estimators/): on the same frames each proposes a K through
+`run_round`, and each one's `held_out_cost` (the gate's A/B) scores the true K below a 10 % wrong one."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from selfcal_ros.core.calib.estimators import Estimator, NoProposal, Proposal, RoundInput
+from selfcal_ros.core.calibrator import CalibratorConfig, OnlineCalibrator
+from selfcal_ros.core.camera import PARAM_NAMES, PinholeCamera
+from selfcal_ros.core.model import ModelConfig, SelfCalModel
+
+torch.set_num_threads(1)
+W, H = 320, 96
+
+
+@pytest.fixture(scope="module")
+def seq():
+    from selfcal_ros.data.synthetic import generate
+
+    return generate("turns", frames=24, seed=3, width=W, height=H, nominal_error=0.1)
+
+
+@pytest.mark.parametrize("name", ["window", "bundle", "photometric"])
+def test_each_estimator_proposes_and_its_ab_prefers_the_truth(seq, name):
+    torch.manual_seed(0)
+    cfg = CalibratorConfig(net_width=0, net_height=0, estimator=name, learn_online=False,
+                           min_principal_point_fov_deg=0.0)
+    cal = OnlineCalibrator(SelfCalModel(ModelConfig(width=160, height=64)), PinholeCamera.from_K(seq.K_nominal, W, H),
+                           cfg)
+    for i in range(len(seq.images)):       # known depth; the poses only where the estimator takes them as given
+        cal.add_frame(float(seq.stamps[i]), seq.images[i], depth=seq.depth[i],
+                      T_world_cam=seq.poses[i] if name == "photometric" else None)
+    assert cal.ready() and cal.estimator == name
+    method: Estimator = cal.method
+    with cal._lock:
+        inp = RoundInput(cal.buffer.train(), cal.buffer.held_out(cfg.holdout_triplets), 0.0, cal.published,
+                         cal.nominal, (W, H), PARAM_NAMES)
+    prop = method.run_round(inp)
+    assert isinstance(prop, Proposal), prop.reason if isinstance(prop, NoProposal) else prop
+    assert (prop.candidate.width, prop.candidate.height) == (W, H) and prop.steps > 0
+    truth = PinholeCamera.from_K(seq.K, W, H)
+    wrong = truth.with_values({"fx": 1.1 * truth.fx, "fy": 1.1 * truth.fy})
+    good, bad = method.held_out_cost(truth), method.held_out_cost(wrong)
+    assert good < bad, (name, good, bad)
+    # the calibrator's own round goes through the same estimator and the gate, and names why it decided
+    est = cal.run_round()
+    assert est.reason and est.decision.code is not None
