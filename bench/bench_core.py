@@ -22,8 +22,8 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from selfcal_ros.core.camera import PinholeCamera  # noqa: E402
-from selfcal_ros.core.geometry import warp  # noqa: E402
+from selfcal_ros.core.camera import PinholeCamera, PinholeModel  # noqa: E402
+from selfcal_ros.core.geometry import pinhole_params, warp  # noqa: E402
 from selfcal_ros.core.losses import ssim  # noqa: E402
 from selfcal_ros.core.model import ModelConfig, SelfCalModel  # noqa: E402
 
@@ -142,7 +142,7 @@ def bench_kornia(reps: int) -> dict:
         K = K.clone().requires_grad_()
 
         def own_warp() -> None:
-            warp(x, depth, T, K)[0].mean().backward()
+            warp(x, depth, T, PinholeModel(), pinhole_params(K))[0].mean().backward()
 
         def k_warp() -> None:
             warp_frame_depth(x, depth, T, K).mean().backward()
@@ -150,7 +150,7 @@ def bench_kornia(reps: int) -> dict:
         t_own = statistics.median(timed(own_warp, reps, 1e9))
         t_k = statistics.median(timed(k_warp, reps, 1e9))
         with torch.no_grad():
-            ours, valid = warp(x, depth, T, K)
+            ours, valid = warp(x, depth, T, PinholeModel(), pinhole_params(K))
             theirs = warp_frame_depth(x, depth, T, K)
             inner = valid.expand_as(ours).clone()
             inner[..., :1, :] = inner[..., -1:, :] = inner[..., :, :1] = inner[..., :, -1:] = False

@@ -111,7 +111,7 @@ def drive(params: dict, seq, gt_depth: bool, gt_pose: bool, pnp: bool = True, lo
     from unittest import mock
 
     from selfcal_ros.core.calibrator import OnlineCalibrator
-    from selfcal_ros.core.fisheye_camera import camera_from_info
+    from selfcal_ros.core.cameras.registry import camera_from_info
     from selfcal_ros.loading import calibrator_from_params
 
     torch.manual_seed(int(params.get("seed", 0)))

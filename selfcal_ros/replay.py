@@ -16,12 +16,13 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-from selfcal_ros.core.camera import PARAM_NAMES, PinholeCamera
+from selfcal_ros.core.camera import PARAM_NAMES
+from selfcal_ros.core.cameras.base import Camera
+from selfcal_ros.core.cameras.registry import camera_from_info
 from selfcal_ros.core.distortion import NO_LENS, DistortedPinhole, LensDistortion
-from selfcal_ros.core.fisheye_camera import EQUIDISTANT, FisheyeCamera, camera_from_info
+from selfcal_ros.core.fisheye_camera import EQUIDISTANT, FisheyeCamera
 from selfcal_ros.errors import UserError
 
-Camera = PinholeCamera | FisheyeCamera
 
 
 def _error(cam: Camera, truth: Camera) -> dict[str, float]:

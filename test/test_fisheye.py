@@ -207,8 +207,8 @@ def test_conversion_refuses_a_pinhole_camera_info():
 
 
 def test_a_fisheye_camera_info_is_refused_for_pinhole_by_the_node_and_the_replay():
-    """One refusal (fisheye_camera.camera_from_info) behind both readers: the session's and the replay's."""
-    from selfcal_ros.core.fisheye_camera import camera_from_info
+    """One refusal (cameras.registry.camera_from_info) behind both readers: the session's and the replay's."""
+    from selfcal_ros.core.cameras.registry import camera_from_info
     from selfcal_ros.params import defaults
     from selfcal_ros.replay import _camera
     from selfcal_ros.session.runtime import CalibrationSession

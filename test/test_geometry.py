@@ -6,10 +6,10 @@ import math
 import pytest
 import torch
 
-from selfcal_ros.core.camera import PinholeModel
+from selfcal_ros.core.camera import CameraModel, PinholeModel
 from selfcal_ros.core.geometry import (axis_angle_to_matrix, backproject, intrinsics_inverse, matrix_to_axis_angle,
                                        pinhole_params, pose_from_axisangle_translation, project, skew, transform,
-                                       warp, warp_model)
+                                       warp)
 
 torch.set_num_threads(2)
 D = torch.float64
@@ -88,7 +88,8 @@ def test_warp_identity_is_exact():
     # With T = I every pixel samples its own centre: exact only with the correct align_corners=False mapping.
     src = torch.rand(2, 3, 16, 40, dtype=D)
     depth = torch.rand(2, 1, 16, 40, dtype=D) + 2
-    warped, valid = warp(src, depth, torch.eye(4, dtype=D).expand(2, 4, 4), _K(2, cx=19.5, cy=7.5))
+    warped, valid = warp(src, depth, torch.eye(4, dtype=D).expand(2, 4, 4), PinholeModel(),
+                         pinhole_params(_K(2, cx=19.5, cy=7.5)))
     assert torch.allclose(warped, src, atol=1e-12) and valid.all()
 
 
@@ -98,7 +99,7 @@ def test_warp_integer_shift_is_exact():
     depth = torch.full((1, 1, 16, 40), 5.0, dtype=D)
     T = torch.eye(4, dtype=D)[None].clone()
     T[0, 0, 3] = 3 * 5.0 / 90.0
-    warped, valid = warp(src, depth, T, _K())
+    warped, valid = warp(src, depth, T, PinholeModel(), pinhole_params(_K()))
     assert torch.allclose(warped[..., :-3], src[..., 3:], atol=1e-12)
     assert valid[..., :-3].all() and not valid[..., -3:].any()
     # border padding repeats the last column for pixels that leave the image
@@ -110,19 +111,21 @@ def test_warp_half_pixel_shift_interpolates():
     depth = torch.full((1, 1, 4, 20), 2.0, dtype=D)
     T = torch.eye(4, dtype=D)[None].clone()
     T[0, 0, 3] = 0.5 * 2.0 / 90.0
-    warped, _ = warp(src, depth, T, _K())
+    warped, _ = warp(src, depth, T, PinholeModel(), pinhole_params(_K()))
     assert torch.allclose(warped[..., :-1], (src[..., :-1] + src[..., 1:]) / 2, atol=1e-12)
 
 
-def test_warp_model_matches_warp():
+def test_the_pinhole_fold_matches_the_generic_chain():
+    """PinholeModel.transfer folds K R K^-1 into one product; CameraModel.transfer unprojects, moves and projects:
+    the same source pixels and validity."""
     g = torch.Generator().manual_seed(2)
-    src = torch.rand(2, 3, 24, 48, generator=g, dtype=D)
-    depth = torch.rand(2, 1, 24, 48, generator=g, dtype=D) * 5 + 3
+    depth = torch.rand(2, 1, 24 * 48, generator=g, dtype=D) * 5 + 3
     T = pose_from_axisangle_translation(torch.randn(2, 3, generator=g, dtype=D) * 0.02,
                                         torch.randn(2, 3, generator=g, dtype=D) * 0.2)
-    K = _K(2)
-    a, va = warp(src, depth, T, K)
-    b, vb = warp_model(src, depth, T, PinholeModel(), pinhole_params(K))
+    params, m = pinhole_params(_K(2)), PinholeModel()
+    pix = torch.stack(torch.meshgrid(torch.arange(48, dtype=D), torch.arange(24, dtype=D), indexing="xy")).reshape(2, -1)
+    a, va = m.transfer(pix, depth, T, params)
+    b, vb = CameraModel.transfer(m, pix, depth, T, params)
     assert torch.allclose(a, b, atol=1e-10) and torch.equal(va, vb)
 
 
@@ -135,7 +138,7 @@ def test_warp_matches_kornia_inside_image():
     depth = torch.rand(2, 1, 24, 48, generator=g) * 5 + 3
     T = pose_from_axisangle_translation(torch.randn(2, 3, generator=g) * 0.02, torch.randn(2, 3, generator=g) * 0.2)
     K = _K(2).float()
-    ours, valid = warp(src, depth, T, K)
+    ours, valid = warp(src, depth, T, PinholeModel(), pinhole_params(K))
     theirs = kdepth.warp_frame_depth(src, depth, T, K)
     # kornia pads with zeros: compare where all four bilinear taps lie inside the image.
     b, _, h, w = src.shape
@@ -154,7 +157,7 @@ def test_warp_gradients_reach_depth_pose_and_K():
     aa = torch.tensor([[0.01, 0.02, 0.0]], dtype=D, requires_grad=True)
     t = torch.tensor([[0.05, 0.0, 0.3]], dtype=D, requires_grad=True)
     K = _K().requires_grad_()
-    warped, _ = warp(src, depth, pose_from_axisangle_translation(aa, t), K)
+    warped, _ = warp(src, depth, pose_from_axisangle_translation(aa, t), PinholeModel(), pinhole_params(K))
     (warped * torch.rand(warped.shape, generator=g, dtype=D)).sum().backward()
     for x in (depth, aa, t):
         assert x.grad is not None and x.grad.abs().sum() > 0

@@ -13,8 +13,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from selfcal_ros.core.camera import PinholeCamera
-from selfcal_ros.core.geometry import warp
+from selfcal_ros.core.camera import PinholeCamera, PinholeModel
+from selfcal_ros.core.geometry import pinhole_params, warp
 from selfcal_ros.core.losses import min_reprojection, photometric
 from selfcal_ros.core.model import ModelConfig, SelfCalModel
 from selfcal_ros.data.synthetic import generate
@@ -96,7 +96,7 @@ def loss_at(data: Triplets, cam: PinholeCamera) -> float:
     K = torch.from_numpy(cam.K).to(data.frames.dtype).expand(data.frames.shape[0], 3, 3)
     rep, valid = [], []
     for i, f in ((0, -1), (2, 1)):
-        warped, ok = warp(data.frames[:, i], data.depth, data.pose[f], K)
+        warped, ok = warp(data.frames[:, i], data.depth, data.pose[f], PinholeModel(), pinhole_params(K))
         rep.append(photometric(warped, data.frames[:, 1]))
         valid.append(ok)
     loss, _, weight = min_reprojection(rep, None, valid)
@@ -162,7 +162,7 @@ def test_true_K_reproduces_the_target_and_wrong_K_does_not():
 
     def median_error(c: PinholeCamera) -> float:
         K = torch.from_numpy(c.K).to(DTYPE).expand(data.frames.shape[0], 3, 3)
-        warped, valid = warp(data.frames[:, 2], data.depth, data.pose[1], K)
+        warped, valid = warp(data.frames[:, 2], data.depth, data.pose[1], PinholeModel(), pinhole_params(K))
         return float(photometric(warped, data.frames[:, 1])[valid].median())
 
     true = median_error(cam)

@@ -123,7 +123,7 @@ DIVERGE = r"""
 import json, sys
 import torch
 import selfcal_ros.core.calibrator as C
-import selfcal_ros.core.calib.estimators.photometric as P
+import selfcal_ros.core.calib.nets as P
 from selfcal_ros.core.camera import PinholeCamera
 from selfcal_ros.core.model import ModelConfig, SelfCalModel
 from selfcal_ros.data.synthetic import generate

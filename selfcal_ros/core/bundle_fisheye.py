@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from selfcal_ros.core.bundle import MIN_POINTS, Tracks, pose_jacobians, tracked_corners
-from selfcal_ros.core.fisheye_pose import _plane, _rays, unit_rays
+from selfcal_ros.core.cameras.base import model_rays
 
 _STEP = 1e-6
 
@@ -29,7 +29,7 @@ def _project(model: Any, params: np.ndarray, Y: np.ndarray) -> tuple[np.ndarray,
 
 def _forward(model: Any, tr: Tracks, params: np.ndarray, R: np.ndarray, t: np.ndarray, log_range: np.ndarray):
     """-> r (N, 4), ok (N, 4), and per source (R X (N, 3), Y (N, 3))."""
-    rays, ok_ray = unit_rays(model, params, tr.p)
+    rays, ok_ray = model_rays(model, params, tr.p)
     X = rays * np.exp(log_range)[:, None]
     r, ok, parts = np.empty((len(tr), 4)), np.empty((len(tr), 4), bool), []
     for s in range(2):
@@ -74,7 +74,7 @@ def model_residuals(model: Any):
 def track_triplet_model(greys: tuple[np.ndarray, np.ndarray, np.ndarray], range_: np.ndarray, camera: Any,
                         max_points: int = 300, lens: np.ndarray | None = None) -> Tracks | None:
     """track_triplet for a FisheyeCamera: corners inside the image circle (3 px margin), PnP on the z = 1 plane of
-    the central rays (fisheye_pose) for the start poses; every tracked corner whose ray is valid is kept, and the
+    the central rays (Camera.normalised) for the start poses; every tracked corner whose ray is valid is kept, and the
     bundle's truncated robust loss ignores the ones that do not fit (a wrong nominal bends the periphery)."""
     mask = None
     if lens is not None:
@@ -83,16 +83,14 @@ def track_triplet_model(greys: tuple[np.ndarray, np.ndarray, np.ndarray], range_
     if got is None:
         return None
     p, q, rng = got
-    params = camera.tensor()[0].numpy()
-    model = camera.camera_model
-    rays, ok = unit_rays(model, params, p)
+    rays, ok = camera.unproject(p)
     X = rays * rng[:, None]
     R, t = np.empty((2, 3, 3)), np.empty((2, 3))
     thr = 1.0 / max(camera.fx, 1e-6)
     for s in range(2):
-        src, ok_s = _rays(camera, q[s])
-        plane, central = _plane(src)
-        use = ok & ok_s & central & (rays[:, 2] > 0.2)
+        plane, central = camera.normalised(q[s])
+        _, ok_s = camera.unproject(q[s])
+        use = ok & central & (rays[:, 2] > 0.2)
         if use.sum() < MIN_POINTS:
             return None
         found, rvec, tvec, inl = cv2.solvePnPRansac(X[use], plane[use], np.eye(3), None, iterationsCount=100,

@@ -37,9 +37,9 @@ from selfcal_ros.core.calib.view_loss import identity_loss, photometric_loss
 from selfcal_ros.core.calib.window_estimator import WindowEstimator
 from selfcal_ros.core.camera import CameraModel, PARAM_NAMES, PinholeCamera, get_camera_model
 from selfcal_ros.core.distortion import NO_LENS, DistortedPinhole, LensDistortion
-from selfcal_ros.core.fisheye_pose import rotation_rates_model
 from selfcal_ros.core.gate import ConfidenceGate, GateConfig, GateDecision, HoldReason
-from selfcal_ros.core.keyframes import Keyframe, KeyframeSelector, TripletBuffer, frame_problem, rotation_rates
+from selfcal_ros.core.keyframes import Keyframe, KeyframeSelector, TripletBuffer, frame_problem
+from selfcal_ros.core.pose_init import rotation_rates
 from selfcal_ros.errors import UserError
 
 __all__ = ["Camera", "CalibratorConfig", "DepthFn", "Estimate", "OnlineCalibrator", "check_distortion",
@@ -188,10 +188,10 @@ class OnlineCalibrator:
 
     def _check_camera(self, cam: Camera | None) -> None:
         """UserError unless `cam` is of the configured camera model (None passes)."""
-        got = "pinhole" if isinstance(cam, PinholeCamera) else getattr(cam, "model", None)
+        got = cam.model_name if cam is not None else None
         if cam is not None and got != self.config.camera_model:
             raise UserError(f"camera_model {self.config.camera_model} needs a {self.config.camera_model} camera, got "
-                            f"{got}" + (" (convert an equidistant camera_info with fisheye_camera.camera_from_info)"
+                            f"{got}" + (" (convert an equidistant camera_info with cameras.registry.camera_from_info)"
                                         if self.fisheye else ""))
 
     @property
@@ -329,10 +329,7 @@ class OnlineCalibrator:
                 self.circle.add(tensor)
         # The image-geometry rotation cross-checks the triplet estimators' gate only; the window measures its own.
         if prev is not None and prev.shape == grey.shape and self.estimator != "window":
-            if self.fisheye:
-                kf.geo_rot = rotation_rates_model(prev, grey, cam_net, self.nets.lens_numpy())
-            else:
-                kf.geo_rot = rotation_rates(prev, grey, cam_net.K)
+            kf.geo_rot = rotation_rates(prev, grey, cam_net, self.nets.lens_numpy())
         with self._lock:
             if depth is not None:
                 d = resize_nearest(depth.astype(np.float32), cfg.net_width, cfg.net_height)

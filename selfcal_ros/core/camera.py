@@ -1,5 +1,7 @@
 """Camera models and the pinhole camera as plain data (K at any resolution, CameraInfo fields, camera_info YAML).
 
+`PinholeCamera` is a `Camera` (core/cameras/base.py); `CameraModel` is the torch side every Camera projects with.
+
 Pixel convention (OpenCV/ROS): pixel (u, v) has its centre at integer coordinates, the image spans
 [-0.5, W - 0.5] x [-0.5, H - 0.5]. Resizing by sx therefore maps u' + 0.5 = (u + 0.5) * sx, so
 cx' = (cx + 0.5) * sx - 0.5 (not cx * sx); this matches cv2.resize / F.interpolate(align_corners=False).
@@ -18,6 +20,8 @@ import numpy as np
 import torch
 import yaml
 
+from selfcal_ros.core.cameras.base import Camera
+from selfcal_ros.core.geometry import intrinsics_inverse
 from selfcal_ros.errors import UserError
 
 PARAM_NAMES = ("fx", "fy", "cx", "cy")   # the pinhole intrinsics, in this order everywhere
@@ -32,6 +36,8 @@ class CameraModel(ABC):
 
     name: str = ""
     param_names: tuple[str, ...] = ()
+    shape_names: tuple[str, ...] = ()     # parameters after fx, fy, cx, cy (a fisheye's lens shape)
+    shape_domain: dict[str, tuple[float, float]] = {}   # open interval where each shape parameter is defined
     # What unproject's rays pair with: "z" (rays with z = 1, times z-depth) or "range" (unit rays, times the
     # distance from the optical centre; fisheye models, which see beyond 90 degrees where z <= 0).
     depth_kind: str = "z"
@@ -43,6 +49,19 @@ class CameraModel(ABC):
     @abstractmethod
     def unproject(self, pix: torch.Tensor, params: torch.Tensor) -> torch.Tensor:
         """pix (B, 2, N) -> rays (B, 3, N) scaled so that z = 1 (multiply by z-depth to get points)."""
+
+    def unproject_valid(self, pix: torch.Tensor, params: torch.Tensor) -> torch.Tensor:
+        """pix (B, 2, N) -> (B, 1, N) bool: inside the model's image domain (where unproject is defined; a
+        pinhole's is the whole plane)."""
+        return torch.ones_like(pix[:, :1], dtype=torch.bool)
+
+    def transfer(self, pix: torch.Tensor, depth: torch.Tensor, T_src_tgt: torch.Tensor, params: torch.Tensor
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Where target pixels land in a source view: pix (2, N) or (B, 2, N), depth (B, 1, N) as the model pairs it,
+        T_src_tgt (B, 4, 4) -> (source pixels (B, 2, N), valid (B, 1, N): projectable). Unproject, move, project;
+        a model may fold the chain (PinholeModel)."""
+        X = self.unproject(pix.expand(len(params), *pix.shape[-2:]), params) * depth
+        return self.project(T_src_tgt[:, :3, :3] @ X + T_src_tgt[:, :3, 3:], params)
 
     @abstractmethod
     def scale_params(self, params: torch.Tensor, sx: float, sy: float) -> torch.Tensor:
@@ -79,6 +98,16 @@ class PinholeModel(CameraModel):
         xy = (pix - c) / f
         return torch.cat([xy, torch.ones_like(xy[:, :1])], dim=1)
 
+    def transfer(self, pix: torch.Tensor, depth: torch.Tensor, T_src_tgt: torch.Tensor, params: torch.Tensor
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+        # K R K^-1 and K t fold the whole chain into one 3x3 product per pixel (cheaper than unproject + project).
+        K = pinhole_K(params)
+        KR = K @ T_src_tgt[:, :3, :3] @ intrinsics_inverse(K)
+        Kt = K @ T_src_tgt[:, :3, 3:]
+        p = (KR @ torch.cat([pix, torch.ones_like(pix[..., :1, :])], -2)) * depth + Kt
+        z = p[:, 2:3]
+        return p[:, :2] / z.clamp(min=1e-3), z > 1e-3
+
     def scale_params(self, params: torch.Tensor, sx: float, sy: float) -> torch.Tensor:
         s = params.new_tensor([sx, sy, sx, sy])
         shift = params.new_tensor([0.0, 0.0, 0.5 * sx - 0.5, 0.5 * sy - 0.5])
@@ -88,6 +117,13 @@ class PinholeModel(CameraModel):
         # vidar's bounds: focal lengths in (0, H + W), principal point inside the image.
         return {"fx": (float(width + height), 0.0), "fy": (float(width + height), 0.0),
                 "cx": (float(width), 0.0), "cy": (float(height), 0.0)}
+
+
+def pinhole_K(params: torch.Tensor) -> torch.Tensor:
+    """(B, >= 4) (fx, fy, cx, cy, ...) -> (B, 3, 3) camera matrices (differentiable)."""
+    fx, fy, cx, cy = params[:, 0], params[:, 1], params[:, 2], params[:, 3]
+    zero, one = torch.zeros_like(fx), torch.ones_like(fx)
+    return torch.stack([fx, zero, cx, zero, fy, cy, zero, zero, one], -1).view(-1, 3, 3)
 
 
 CAMERA_MODELS: dict[str, type[CameraModel]] = {"pinhole": PinholeModel}
@@ -113,7 +149,7 @@ def _finite(name: str, value: Any) -> float:
 
 
 @dataclass(frozen=True)
-class PinholeCamera:
+class PinholeCamera(Camera):
     """Pinhole intrinsics at a given image size (pixels, centre-of-pixel at integer coordinates)."""
 
     width: int
@@ -143,6 +179,23 @@ class PinholeCamera:
         return {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy}
 
     @property
+    def model_name(self) -> str:
+        return "pinhole"
+
+    @property
+    def camera_model(self) -> CameraModel:
+        return PinholeModel()
+
+    def jacobian(self, points: np.ndarray, step: float = 0.0) -> np.ndarray:
+        """points (N, 3) -> (N, 2, 4) d pixel / d (fx, fy, cx, cy), analytic: u = fx x / z + cx, v = fy y / z + cy."""
+        X = np.asarray(points, np.float64)
+        out = np.zeros((len(X), 2, 4))
+        out[:, 0, 0] = X[:, 0] / X[:, 2]
+        out[:, 1, 1] = X[:, 1] / X[:, 2]
+        out[:, 0, 2] = out[:, 1, 3] = 1.0
+        return out
+
+    @property
     def pinhole(self) -> PinholeCamera:
         """The plain K (a subclass drops what it adds, e.g. a lens)."""
         return self
@@ -151,10 +204,6 @@ class PinholeCamera:
         """The same camera with the given parameters replaced (the others kept)."""
         v = {**self.as_dict(), **values}
         return PinholeCamera(self.width, self.height, v["fx"], v["fy"], v["cx"], v["cy"])
-
-    def shape_distance_px(self, other: PinholeCamera) -> float:
-        """Pixels a shape difference moves the image by: a plain pinhole has no shape (subclasses do)."""
-        return 0.0
 
     def scaled(self, width: int, height: int) -> PinholeCamera:
         """The same camera for the image resized to (width, height)."""

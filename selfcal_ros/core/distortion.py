@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 
 from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.cameras.base import Camera
 from selfcal_ros.errors import UserError
 
 # CameraInfo distortion_model -> number of D coefficients the model has
@@ -141,6 +142,10 @@ class DistortedPinhole(PinholeCamera):
     def pinhole(self) -> PinholeCamera:
         return PinholeCamera(self.width, self.height, self.fx, self.fy, self.cx, self.cy)
 
+    @property
+    def without_lens(self) -> PinholeCamera:
+        return self.pinhole
+
     def as_dict(self) -> dict[str, float]:
         return {**super().as_dict(), "k1": self.lens.coeffs[0], "k2": self.lens.coeffs[1]}
 
@@ -153,6 +158,21 @@ class DistortedPinhole(PinholeCamera):
 
     def cropped(self, x0: int, y0: int, width: int, height: int) -> DistortedPinhole:
         return DistortedPinhole.of(self.pinhole.cropped(x0, y0, width, height), self.lens)
+
+    def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """points (N, 3) numpy -> (raw pixels (N, 2) through the lens, valid (N,): z > 0)."""
+        X = np.asarray(points, np.float64)
+        return self.lens.project(X, self.K), X[:, 2] > 1e-3
+
+    def unproject(self, pix: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """raw pixels (N, 2) numpy -> (z = 1 rays (N, 3) of the undistorted camera, valid (N,))."""
+        und = self.lens.undistort(np.asarray(pix, np.float64), self.K)
+        rays = np.linalg.solve(self.K, np.c_[und, np.ones(len(und))].T).T
+        return rays, np.isfinite(rays).all(1)
+
+    def jacobian(self, points: np.ndarray, step: float = 1e-6) -> np.ndarray:
+        """(N, 2, 6) d raw pixel / d (fx, fy, cx, cy, k1, k2), numeric (the lens bends the pinhole's)."""
+        return Camera.jacobian(self, points, step)
 
     def shape_distance_px(self, other: PinholeCamera) -> float:
         """Largest pixel distance, over the image's corners and edge midpoints, between where this lens and

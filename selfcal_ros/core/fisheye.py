@@ -35,8 +35,6 @@ class FisheyeModel(CameraModel):
     """Shared parts: (fx, fy, cx, cy) first, shape parameters after; unit rays; range depth."""
 
     depth_kind = "range"
-    shape_names: tuple[str, ...] = ()
-    shape_domain: dict[str, tuple[float, float]] = {}   # open interval where each shape parameter is defined
 
     def _normalised(self, pix: torch.Tensor, params: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """pix (B, 2, N) -> (mx, my) each (B, 1, N): (u - cx) / fx, (v - cy) / fy."""

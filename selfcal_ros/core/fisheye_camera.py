@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from selfcal_ros.core.cameras.base import Camera
 from selfcal_ros.core.fisheye import FISHEYE_MODELS, FisheyeModel, ray_angle
 from selfcal_ros.core.fisheye_fit import fit_equidistant, fit_from_equidistant, valid_rays
 from selfcal_ros.errors import UserError
@@ -35,7 +36,7 @@ def get_fisheye_model(name: str) -> FisheyeModel:
 
 
 @dataclass(frozen=True)
-class FisheyeCamera:
+class FisheyeCamera(Camera):
     """Native fisheye intrinsics at (width, height).
 
     params: in `FISHEYE_MODELS[model].param_names` order (fx, fy, cx, cy, shape...); fov_deg: the lens' field of
@@ -78,6 +79,10 @@ class FisheyeCamera:
     @property
     def camera_model(self) -> FisheyeModel:
         return get_fisheye_model(self.model)
+
+    @property
+    def model_name(self) -> str:
+        return self.model
 
     @property
     def K(self) -> np.ndarray:
@@ -236,21 +241,6 @@ def _equidistant_cached(model: str, width: int, height: int, params: tuple[float
     return fit_equidistant(get_fisheye_model(model), p, width, height, step, fov_deg)
 
 
-def camera_from_info(info: dict, camera_model: str, fov_deg: float = DEFAULT_FOV_DEG) -> Any:
-    """The starting camera of `camera_model` from CameraInfo plain data: a PinholeCamera for pinhole (K as is;
-    UserError for an `equidistant` camera_info, a fisheye), else the fisheye model fitted to the `equidistant`
-    camera_info (UserError for any other distortion model)."""
-    from selfcal_ros.core.camera import PinholeCamera
-
-    if camera_model == "pinhole":
-        if info.get("distortion_model") == EQUIDISTANT:
-            raise UserError(f"camera_info is {EQUIDISTANT} (a fisheye) but camera_model is pinhole; set "
-                            "camera_model ucm, eucm or ds")
-        return PinholeCamera.from_camera_info(info)
-    get_fisheye_model(camera_model)
-    return FisheyeCamera.from_camera_info(info, camera_model, fov_deg)
-
-
 def shape_distance_px(a: FisheyeCamera, b: FisheyeCamera, step: float | None = None) -> float:
     """Largest pixel distance over a's valid field of view between the projections of the same rays with a's and
     with b's shape parameters, both at a's fx, fy, cx, cy (b scaled to a's size): what the shape change alone does
@@ -301,4 +291,4 @@ def is_fisheye(camera_model: str) -> bool:
 
 
 __all__ = ["FisheyeCamera", "get_fisheye_model", "is_fisheye", "lens_mask_from_images", "lens_mask_from_max",
-           "camera_from_info", "shape_distance_px", "EQUIDISTANT", "YAML_KEY", "DEFAULT_FOV_DEG", "DEFAULT_SHAPE"]
+           "shape_distance_px", "EQUIDISTANT", "YAML_KEY", "DEFAULT_FOV_DEG", "DEFAULT_SHAPE"]

@@ -93,22 +93,22 @@ def observability(excitation: dict[str, float], min_deg: float, aspect_tie: bool
     return {"fx": fx, "fy": fy, "cx": rot, "cy": rot, **{n: rot for n in shape}}
 
 
-def names_of(cam) -> tuple[str, ...]:
-    """fx, fy, cx, cy, then a fisheye camera's shape parameters (PARAM_NAMES for a PinholeCamera)."""
-    return tuple(cam.as_dict())
+def names_of(cam: Camera) -> tuple[str, ...]:
+    """fx, fy, cx, cy, then a fisheye camera's shape parameters or a lens' k1, k2 (PARAM_NAMES for a pinhole)."""
+    return cam.param_names
 
 
 def _is_shape(name: str) -> bool:
     return name not in PARAM_NAMES
 
 
-def _compose(candidate, published, take: dict[str, bool]):
+def _compose(candidate: Camera, published: Camera, take: dict[str, bool]) -> Camera:
     """Candidate values where `take` is true, published values elsewhere (both at the same image size)."""
     c = candidate.as_dict()
     return published.with_values({k: c[k] for k in published.as_dict() if take[k]})
 
 
-def _deviation(cam, nominal, name: str) -> float:
+def _deviation(cam: Camera, nominal: Camera, name: str) -> float:
     """Relative deviation of one parameter from the nominal (principal point relative to the image size; a
     fisheye's dimensionless shape parameters absolute)."""
     if _is_shape(name):
@@ -117,7 +117,7 @@ def _deviation(cam, nominal, name: str) -> float:
     return abs(getattr(cam, name) - getattr(nominal, name)) / denom
 
 
-def _shape_px(a, b) -> float:
+def _shape_px(a: Camera, b: Camera) -> float:
     """Pixels the shape difference between cameras a and b moves the image by (a fisheye's shape, a lens' k1 and
     k2; 0 for a plain pinhole)."""
     return a.shape_distance_px(b)

@@ -5,10 +5,13 @@ grid_sample with align_corners=False wants pixel centres at 2 * (u + 0.5) / W - 
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import torch
 import torch.nn.functional as F
 
-from selfcal_ros.core.camera import CameraModel
+if TYPE_CHECKING:   # core/camera.py's PinholeModel folds its warp with intrinsics_inverse (below)
+    from selfcal_ros.core.camera import CameraModel
 
 
 def pixel_grid(height: int, width: int, dtype: torch.dtype = torch.float32,
@@ -138,40 +141,20 @@ def sample(src: torch.Tensor, pix: torch.Tensor, padding_mode: str = "border") -
     return F.grid_sample(src, grid, mode="bilinear", padding_mode=padding_mode, align_corners=False)
 
 
-def warp(src: torch.Tensor, depth_tgt: torch.Tensor, T_src_tgt: torch.Tensor, K: torch.Tensor,
-         padding_mode: str = "border") -> tuple[torch.Tensor, torch.Tensor]:
-    """Synthesise the target view from a source view (pinhole).
+def warp(src: torch.Tensor, depth_tgt: torch.Tensor, T_src_tgt: torch.Tensor, model: CameraModel,
+         params: torch.Tensor, padding_mode: str = "border",
+         src_valid: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Synthesise the target view from a source view, for any CameraModel.
 
-    src (B, C, H, W) source image, depth_tgt (B, 1, H, W) target z-depth, T_src_tgt (B, 4, 4), K (B, 3, 3)
-    -> warped (B, C, H, W), valid (B, 1, H, W) bool (in front of the source camera and inside its image).
-    """
-    b, _, h, w = src.shape
-    # K R K^-1 and K t fold the whole chain into one 3x3 product per pixel (cheaper than backproject+project).
-    KR = K @ T_src_tgt[:, :3, :3] @ intrinsics_inverse(K)
-    Kt = K @ T_src_tgt[:, :3, 3:]
-    grid = homogeneous_grid(h, w, depth_tgt.dtype, depth_tgt.device)
-    p = (KR @ grid) * depth_tgt.reshape(b, 1, h * w) + Kt
-    z = p[:, 2:3]
-    pix = p[:, :2] / z.clamp(min=1e-3)
-    u, v = pix[:, 0:1], pix[:, 1:2]
-    valid = (z > 1e-3) & (u >= -0.5) & (u <= w - 0.5) & (v >= -0.5) & (v <= h - 0.5)  # False for NaN too
-    return sample(src, pix, padding_mode), valid.reshape(b, 1, h, w)
-
-
-def warp_model(src: torch.Tensor, depth_tgt: torch.Tensor, T_src_tgt: torch.Tensor, model: CameraModel,
-               params: torch.Tensor, padding_mode: str = "border",
-               src_valid: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """`warp` for any CameraModel: params (B, P) in the model's order. Same shapes as `warp`.
-
-    depth_tgt is what the model's rays pair with (model.depth_kind: z-depth, or range for fisheye models).
+    src (B, C, H, W) source image, depth_tgt (B, 1, H, W) what the model's rays pair with (model.depth_kind:
+    z-depth, or range for fisheye models), T_src_tgt (B, 4, 4), params (B, P) in the model's order
+    -> warped (B, C, H, W), valid (B, 1, H, W) bool (projectable into the source and inside its image).
     src_valid (B or 1, 1, H, W) bool: the source's usable pixels (a fisheye's image circle); samples that touch
     anything outside it are invalid."""
     b, _, h, w = src.shape
-    pix = pixel_grid(h, w, depth_tgt.dtype, depth_tgt.device).expand(b, 2, h * w)
-    X = model.unproject(pix, params) * depth_tgt.reshape(b, 1, h * w)
-    pix_src, valid = model.project(transform(T_src_tgt, X), params)
-    valid = valid & model.in_image(pix_src, w, h)
-    valid = valid.reshape(b, 1, h, w)
+    pix = pixel_grid(h, w, depth_tgt.dtype, depth_tgt.device)
+    pix_src, valid = model.transfer(pix, depth_tgt.reshape(b, 1, h * w), T_src_tgt, params)
+    valid = (valid & model.in_image(pix_src, w, h)).reshape(b, 1, h, w)     # False for NaN too
     if src_valid is not None:
         # Bilinear taps must all lie inside: > 0.999 of the sampled mask (zeros outside the image).
         inside = sample(src_valid.to(src.dtype).expand(b, 1, h, w), pix_src.detach(), "zeros") > 0.999
@@ -193,4 +176,4 @@ def disp_to_depth(disp: torch.Tensor, min_depth: float, max_depth: float) -> tup
 
 __all__ = ["pixel_grid", "homogeneous_grid", "intrinsics_inverse", "backproject", "transform", "project",
            "pixels_to_grid", "skew", "axis_angle_to_matrix", "matrix_to_axis_angle",
-           "pose_from_axisangle_translation", "sample", "warp", "warp_model", "pinhole_params", "disp_to_depth"]
+           "pose_from_axisangle_translation", "sample", "warp", "pinhole_params", "disp_to_depth"]

@@ -49,26 +49,6 @@ def image_motion(prev_grey: np.ndarray, grey: np.ndarray) -> float:
     return float(np.median(np.linalg.norm((nxt - pts).reshape(-1, 2)[ok], axis=1)))
 
 
-def rotation_rates(prev_grey: np.ndarray, grey: np.ndarray, K: np.ndarray) -> tuple[float, float] | None:
-    """(|pitch|, |yaw|) in degrees between two (h, w) uint8 frames from the essential matrix of tracked corners,
-    K (3, 3) at that size; None when it cannot be estimated. An image-geometry cross-check of the pose net's
-    rotation: a pose net that hallucinates yaw on straight driving must not make fx look observable."""
-    pts = cv2.goodFeaturesToTrack(prev_grey, maxCorners=200, qualityLevel=0.01, minDistance=4, blockSize=5)
-    if pts is None or len(pts) < 20:
-        return None
-    nxt, status, _ = cv2.calcOpticalFlowPyrLK(prev_grey, grey, pts, None, winSize=(15, 15), maxLevel=2)
-    ok = status.reshape(-1) == 1
-    a, b = pts.reshape(-1, 2)[ok], nxt.reshape(-1, 2)[ok]
-    if len(a) < 20:
-        return None
-    E, inl = cv2.findEssentialMat(a, b, K, method=cv2.RANSAC, prob=0.999, threshold=1.0)
-    if E is None or E.shape != (3, 3):
-        return None
-    _, R, _, _ = cv2.recoverPose(E, a, b, K, mask=inl)
-    rvec = cv2.Rodrigues(R)[0].reshape(3)
-    return float(abs(np.degrees(rvec[0]))), float(abs(np.degrees(rvec[1])))
-
-
 class KeyframeSelector:
     """Keeps a frame when it moved at least `min_motion_px` (net-size pixels) from the last keyframe.
 

@@ -13,7 +13,7 @@ import torch.nn.functional as F
 
 from selfcal_ros.core.camera import PinholeCamera, atomic_write_bytes, get_camera_model
 from selfcal_ros.core.fisheye_camera import FisheyeCamera
-from selfcal_ros.core.geometry import disp_to_depth, pose_from_axisangle_translation, warp, warp_model
+from selfcal_ros.core.geometry import disp_to_depth, pose_from_axisangle_translation, warp
 from selfcal_ros.core.losses import min_reprojection, photometric, smoothness, smoothness_weight
 from selfcal_ros.core.networks import DepthDecoder, IntrinsicNet, PoseDecoder, ResnetEncoder
 from selfcal_ros.errors import UserError
@@ -157,12 +157,11 @@ class SelfCalModel(nn.Module):
             else:
                 out[("pose", f)] = self.predict_pose(sources[f], tgt, src_is_later=f > 0)
 
-        K = self.intrinsics().to(frames.dtype).expand(b, 3, 3)
-        out["K"] = K
+        out["K"] = self.intrinsics().to(frames.dtype).expand(b, 3, 3)
+        params = self.intrinsics.values().to(frames.dtype)[None].expand(b, -1)
+        out["params"] = params
         lens = self.intrinsics.lens_mask()          # None for pinhole
         if lens is not None:
-            params = self.intrinsics.values().to(frames.dtype)[None].expand(b, -1)
-            out["params"] = params
             lens = lens.to(frames.device)
         identity = [photometric(sources[f], tgt) for f in SOURCE_FRAMES] if cfg.automask else None
 
@@ -171,11 +170,9 @@ class SelfCalModel(nn.Module):
         for s in scales:
             rep, valid = [], []
             for f in SOURCE_FRAMES:
-                if lens is None:
-                    warped, ok = warp(sources[f], out[("depth", s)], out[("pose", f)], K)
-                else:
-                    warped, ok = warp_model(sources[f], out[("depth", s)], out[("pose", f)], self.intrinsics.model,
-                                            params, src_valid=lens)
+                warped, ok = warp(sources[f], out[("depth", s)], out[("pose", f)], self.intrinsics.model, params,
+                                  src_valid=lens)
+                if lens is not None:
                     ok = ok & lens
                 out[("warped", f, s)], out[("valid", f, s)] = warped, ok
                 rep.append(photometric(warped, tgt))

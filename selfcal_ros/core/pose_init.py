@@ -5,11 +5,17 @@ per-triplet pose refinement settles where translation absorbs the rotation error
 the bundled model: loss 3x higher than from the true pose, K biased by 10-25 %). Tracked corners back-projected
 with the frozen depth and the current K give a RANSAC PnP pose whose rotation is right to the K error, and the
 depth net's own scale comes with it, which the joint K + pose refinement then only has to polish.
+
+Any Camera: the corners are lifted through its unprojection, and the source corners are put on the normalised
+z = 1 plane (`Camera.normalised`, K = identity) where PnP and the essential matrix work unchanged, with their pixel
+thresholds divided by fx. For a fisheye only the central rays are used there (the plane stretches the periphery).
 """
 from __future__ import annotations
 
 import cv2
 import numpy as np
+
+from selfcal_ros.core.cameras.base import Camera
 
 MIN_POINTS = 12
 
@@ -39,21 +45,58 @@ def tracked_with_values(grey_tgt: np.ndarray, grey_src: np.ndarray, values_tgt: 
     return p_tgt, p_src, values_tgt[vi, ui].astype(np.float64)
 
 
-def pnp_pose(grey_tgt: np.ndarray, grey_src: np.ndarray, depth_tgt: np.ndarray,
-             K: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+def inside_circle(lens: np.ndarray | None, pts: np.ndarray, margin: int = 3) -> np.ndarray:
+    """(N,) bool: pts (N, 2) at least `margin` px inside the (h, w) bool image circle (rim corners are not scene);
+    all True without one (None)."""
+    if lens is None:
+        return np.ones(len(pts), bool)
+    inner = cv2.erode(lens.astype(np.uint8), np.ones((2 * margin + 1, 2 * margin + 1), np.uint8)) > 0
+    h, w = inner.shape
+    ui = np.clip(np.round(pts[:, 0]).astype(int), 0, w - 1)
+    vi = np.clip(np.round(pts[:, 1]).astype(int), 0, h - 1)
+    return inner[vi, ui]
+
+
+def pnp_pose(grey_tgt: np.ndarray, grey_src: np.ndarray, depth_tgt: np.ndarray, camera: Camera,
+             lens: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray] | None:
     """T_src_tgt as (rotation vector (3,), translation (3,)) in the depth's units, or None when too few inliers.
 
-    grey_* (h, w) uint8, depth_tgt (h, w) z-depth of the target, K (3, 3) at that size."""
+    grey_* (h, w) uint8, depth_tgt (h, w) of the target as `camera` pairs it (z-depth, or range for a fisheye),
+    camera at (w, h), lens (h, w) bool: a fisheye's image circle (None: the whole image)."""
     tracked = tracked_with_values(grey_tgt, grey_src, depth_tgt)
     if tracked is None:
         return None
-    p_tgt, p_src, z = tracked
-    keep = np.isfinite(z) & (z > 0)
+    p_tgt, p_src, depth = tracked
+    X, ok_t = camera.lift(p_tgt, depth)
+    q_src, ok_s = camera.normalised(p_src)
+    keep = ok_t & ok_s & inside_circle(lens, p_tgt) & inside_circle(lens, p_src)
     if keep.sum() < MIN_POINTS:
         return None
-    rays = np.linalg.solve(K, np.stack([p_tgt[keep, 0], p_tgt[keep, 1], np.ones(int(keep.sum()))]).astype(np.float64))
-    got = pnp_inliers((rays * z[keep]).T, p_src[keep].astype(np.float64), K)
+    got = pnp_inliers(X[keep], q_src[keep], np.eye(3), threshold_px=1.0 / max(camera.fx, 1e-6))
     return None if got is None else got[:2]
+
+
+def rotation_rates(prev_grey: np.ndarray, grey: np.ndarray, camera: Camera, lens: np.ndarray | None = None
+                   ) -> tuple[float, float] | None:
+    """(|pitch|, |yaw|) in degrees between two (h, w) uint8 frames from the essential matrix of tracked corners
+    on the normalised plane, camera at that size; None when it cannot be estimated. An image-geometry cross-check
+    of the pose net's rotation: a pose net that hallucinates yaw on straight driving must not make fx look
+    observable."""
+    a, b = track(prev_grey, grey)
+    if len(a) < 20:
+        return None
+    qa, oka = camera.normalised(a)
+    qb, okb = camera.normalised(b)
+    keep = oka & okb & inside_circle(lens, a) & inside_circle(lens, b)
+    if keep.sum() < 20:
+        return None
+    thr = 1.0 / max(camera.fx, 1e-6)     # 1 px at the image centre, on the z = 1 plane
+    E, inl = cv2.findEssentialMat(qa[keep], qb[keep], np.eye(3), method=cv2.RANSAC, prob=0.999, threshold=thr)
+    if E is None or E.shape != (3, 3):
+        return None
+    _, R, _, _ = cv2.recoverPose(E, qa[keep], qb[keep], np.eye(3), mask=inl)
+    rvec = cv2.Rodrigues(R)[0].reshape(3)
+    return float(abs(np.degrees(rvec[0]))), float(abs(np.degrees(rvec[1])))
 
 
 def pnp_inliers(X: np.ndarray, q: np.ndarray, K: np.ndarray, threshold_px: float = 1.0

@@ -173,7 +173,7 @@ class CalibrationSession:
         """CameraInfo plain data -> the camera the calibrator learns: K as a PinholeCamera, or for a fisheye
         camera_model the model fitted to the `equidistant` camera_info (UserError for another distortion model).
         cache: the nominal arrives with every frame, the fit costs ~0.1-1 s: refit only when the message changes."""
-        from selfcal_ros.core.fisheye_camera import camera_from_info
+        from selfcal_ros.core.cameras.registry import camera_from_info
 
         model = self.params["camera_model"]
         if model == "pinhole":

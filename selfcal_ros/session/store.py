@@ -58,16 +58,15 @@ class CalibrationStore:
     def resume(self) -> Resumed | str | None:
         """The persisted calibration; a warning (str) when the file is unusable (a corrupt one is set aside as
         <file>.corrupt); None without a file."""
-        from selfcal_ros.core.camera import PinholeCamera, read_camera_info_yaml
-        from selfcal_ros.core.fisheye_camera import FisheyeCamera
+        from selfcal_ros.core.camera import read_camera_info_yaml
+        from selfcal_ros.core.cameras.registry import camera_from_yaml
 
         if not self.path.is_file():
             return None
         try:
             info = read_camera_info_yaml(self.path)
             # A fisheye file keeps its native parameters beside the equidistant K, D (FisheyeCamera.save_yaml).
-            cam = PinholeCamera.from_camera_info(info) if self.camera_model == "pinhole" else \
-                FisheyeCamera.load_yaml(self.path, self.camera_model)
+            cam = camera_from_yaml(self.path, self.camera_model)
         except UserError as e:
             bad = self.path.with_name(self.path.name + ".corrupt")
             try:

@@ -57,9 +57,9 @@ def bag_clips(paths: Iterable[str | Path], width: int, height: int, max_gap_s: f
 
     K comes from the bag's /camera/camera_info (None-safe: the caller may give --nominal instead); the truth
     from /ground_truth/camera_info when the bag has it. camera_model ucm | eucm | ds converts an `equidistant`
-    camera_info into that model (fisheye_camera.camera_from_info); a pinhole run refuses one.
+    camera_info into that model (cameras.registry.camera_from_info); a pinhole run refuses one.
     """
-    from selfcal_ros.core.fisheye_camera import camera_from_info
+    from selfcal_ros.core.cameras.registry import camera_from_info
     from selfcal_ros.data import bags
 
     clips: list[Clip] = []

@@ -20,7 +20,6 @@ from selfcal_ros.core.calib.learned import (LearnedEstimate, bundle_rotations, c
                                             learned_sigma, triplet_corners)
 from selfcal_ros.core.calib.nets import TripletNets
 from selfcal_ros.core.calib.types import Camera, fmt_camera
-from selfcal_ros.core.calib.view_loss import photometric_loss
 from selfcal_ros.core.calib.window_estimator import WindowEstimator
 from selfcal_ros.core.camera import PARAM_NAMES, PinholeCamera
 from selfcal_ros.core.gate import GateDecision, HoldReason
@@ -119,14 +118,14 @@ class OnlineLearning:
         nets, cfg = self.nets, self.nets.config
         frames, depth, ident = nets.stack(batch)
         T_prev, T_next, motion = nets.net_poses(batch)     # through the decoder: the pose net learns
-        K = nets.learned(len(batch))
-        loss = photometric_loss(frames, depth, T_prev, T_next, K, ident)
+        loss = nets.loss(frames, depth, T_prev, T_next, nets.learned(len(batch)), ident)
+        K = nets.intrinsics()                                # (3, 3) for the corners
         corner_terms, pull_terms = [], []
         for j, t in enumerate(batch):
             corners, rot = geo[t.id]
             if corners is not None:
-                corner_terms += [corner_reprojection(corners[0], T_prev[j], K[0]),
-                                 corner_reprojection(corners[1], T_next[j], K[0])]
+                corner_terms += [corner_reprojection(corners[0], T_prev[j], K),
+                                 corner_reprojection(corners[1], T_next[j], K)]
             if rot is not None:
                 # robust: a bundle pose can be off by a degree where the window restarted
                 pull_terms.append(torch.nn.functional.huber_loss(torch.rad2deg(motion[j, :, :3]), torch.rad2deg(rot),
@@ -153,7 +152,7 @@ class OnlineLearning:
         nets.fill_caches(triplets)
         frames, depth, ident = nets.stack(triplets)
         T_prev, T_next, _ = nets.net_poses(triplets)
-        return float(photometric_loss(frames, depth, T_prev, T_next, nets.learned(len(triplets)), ident))
+        return float(nets.loss(frames, depth, T_prev, T_next, nets.learned(len(triplets)), ident))
 
     def _drop_nonfinite_depth(self, triplets: list[Triplet]) -> list[Triplet]:
         """The triplets whose frozen depth is finite; the others leave the buffer, with an event. Checked once per

@@ -17,9 +17,8 @@ import torch
 from selfcal_ros.core.calib.config import CalibratorConfig
 from selfcal_ros.core.calib.types import Camera, DepthFn
 from selfcal_ros.core.calib.view_loss import identity_loss, photometric_loss
-from selfcal_ros.core.camera import CameraModel, PARAM_NAMES, PinholeCamera
-from selfcal_ros.core.fisheye_camera import FisheyeCamera
-from selfcal_ros.core.fisheye_pose import pnp_pose_model
+from selfcal_ros.core.camera import CameraModel, PARAM_NAMES
+from selfcal_ros.core.cameras.registry import camera_from_values
 from selfcal_ros.core.geometry import matrix_to_axis_angle, pose_from_axisangle_translation
 from selfcal_ros.core.keyframes import Triplet
 from selfcal_ros.core.networks import IntrinsicNet
@@ -60,7 +59,7 @@ class TripletNets:
         for p in self.decoder.parameters():
             p.requires_grad_(True)
         self.intrinsics = IntrinsicNet(cfg.net_width, cfg.net_height, cfg.camera_model,
-                                       start.pinhole if isinstance(start, PinholeCamera) else start,
+                                       start.without_lens,
                                        aspect_tie=cfg.aspect_tie).to(self.device)
         if held_axes:
             self.intrinsics.set_frozen(held_axes)
@@ -144,21 +143,14 @@ class TripletNets:
         return aa[:, 0], tr[:, 0]
 
     def initial_motion(self, batch: list[Triplet], camera: Camera) -> torch.Tensor:
-        """(B, 2, 6) rows [T_cur_prev, T_next_cur] as (axis-angle, translation): PnP at `camera`'s K where it
-        succeeds (see pose_init: the pose net's guess is a poor start), else the pose net. A fisheye's PnP runs on
-        its rays (fisheye_pose.pnp_pose_model), with `camera`'s model unprojecting the tracked corners."""
+        """(B, 2, 6) rows [T_cur_prev, T_next_cur] as (axis-angle, translation): PnP at `camera` (net size) where
+        it succeeds (see pose_init: the pose net's guess is a poor start), else the pose net."""
         with torch.no_grad():
             m = motion_rows(*self.net_motion(batch))
-        if self.fisheye:
-            cam_net, lens = camera.scaled(self.config.net_width, self.config.net_height), self.lens_numpy()
+        cam_net, lens = camera.scaled(self.config.net_width, self.config.net_height), self.lens_numpy()
 
-            def solve(grey_tgt: np.ndarray, grey_src: np.ndarray, depth: np.ndarray):
-                return pnp_pose_model(grey_tgt, grey_src, depth, cam_net, lens)
-        else:
-            K_net = self.net_camera(camera).cpu().numpy().astype(np.float64)
-
-            def solve(grey_tgt: np.ndarray, grey_src: np.ndarray, depth: np.ndarray):
-                return pnp_pose(grey_tgt, grey_src, depth, K_net)
+        def solve(grey_tgt: np.ndarray, grey_src: np.ndarray, depth: np.ndarray):
+            return pnp_pose(grey_tgt, grey_src, depth, cam_net, lens)
         for i, t in enumerate(batch):
             geo = _pnp_motion(t, solve)
             if geo is not None:
@@ -213,39 +205,33 @@ class TripletNets:
         return T_prev, T_next, motion
 
     # -- cameras at the net size -----------------------------------------------------------------------------
-    def net_camera(self, cam: Camera) -> torch.Tensor:
-        """(3, 3) K of `cam` at the net size, on the device."""
-        return torch.from_numpy(cam.scaled(self.config.net_width, self.config.net_height).K).float().to(self.device)
-
-    def net_tensor(self, cam: Camera, n: int) -> torch.Tensor:
-        """What photometric_loss takes for `cam` at the net size: K (n, 3, 3), or a fisheye's parameters (n, P)."""
-        if not self.fisheye:
-            return self.net_camera(cam).expand(n, 3, 3)
+    def net_params(self, cam: Camera, n: int) -> torch.Tensor:
+        """What photometric_loss takes for `cam` at the net size: its camera model's parameters (n, P)."""
         p = cam.scaled(self.config.net_width, self.config.net_height).tensor(torch.float32)
         return p.to(self.device).expand(n, -1)
 
     def learned(self, n: int) -> torch.Tensor:
-        """The IntrinsicNet's current camera as photometric_loss takes it (differentiable): (n, 3, 3) or (n, P)."""
-        return self.intrinsics().expand(n, 3, 3) if not self.fisheye else self.intrinsics.values()[None].expand(n, -1)
+        """The IntrinsicNet's current parameters as photometric_loss takes them (differentiable): (n, P)."""
+        return self.intrinsics.values()[None].expand(n, -1)
 
     def lens_numpy(self) -> np.ndarray | None:
         """(h, w) bool image circle at the net size; None for pinhole."""
         lens = self.lens_mask()
         return None if lens is None else lens[0, 0].cpu().numpy()
 
-    def loss_kw(self) -> dict[str, Any]:
-        """photometric_loss's camera-model arguments: none for pinhole; the model and the image circle for a fisheye."""
-        return {"model": self.camera_model, "lens": self.lens_mask()} if self.fisheye else {}
+    def loss(self, frames: torch.Tensor, depth: torch.Tensor, T_prev: torch.Tensor, T_next: torch.Tensor,
+             params: torch.Tensor, identity: torch.Tensor | None = None, reduce: bool = True) -> torch.Tensor:
+        """photometric_loss through this camera model, inside a fisheye's image circle (shapes: view_loss)."""
+        return photometric_loss(frames, depth, T_prev, T_next, self.camera_model, params, identity, reduce,
+                                self.lens_mask())
 
     def camera(self, values: dict[str, float], width: int, height: int) -> Camera:
         """A camera of the configured model from parameter values (a fisheye's shape kept inside its open domain)."""
-        if not self.fisheye:
-            return PinholeCamera(width, height, **{n: values[n] for n in PARAM_NAMES})
         v = dict(values)
         for n in self.camera_model.shape_names:
             lo, hi = self.camera_model.shape_domain[n]
             v[n] = min(max(v[n], lo + 1e-6), hi - 1e-6)
-        return FisheyeCamera.from_dict(self.config.camera_model, width, height, v, self.intrinsics.fov_deg)
+        return camera_from_values(self.config.camera_model, width, height, v, self.intrinsics.fov_deg)
 
     # -- scores and rollback ---------------------------------------------------------------------------------
     def photometric_held_out(self, camera: Camera, held: list[Triplet]) -> float:
@@ -254,8 +240,7 @@ class TripletNets:
         refinement), so that the A/B cannot favour the K the training poses were co-tuned with."""
         cfg = self.config
         frames, depth, ident = self.stack(held)
-        K = self.net_tensor(camera, len(held))
-        kw = self.loss_kw()
+        K = self.net_params(camera, len(held))
         motion = None
         if cfg.pose_refine:
             motion = self.initial_motion(held, camera).requires_grad_(True)
@@ -263,13 +248,13 @@ class TripletNets:
             free = any("T" not in t.cache for t in held)     # known poses (sensor, ground truth) are not refitted
             for _ in range(cfg.ab_pose_steps if free else 0):
                 T_prev, T_next, _ = self.poses(held, motion)
-                loss = photometric_loss(frames, depth, T_prev, T_next, K, ident, **kw)
+                loss = self.loss(frames, depth, T_prev, T_next, K, ident)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
         with torch.no_grad():
             T_prev, T_next, _ = self.poses(held, None if motion is None else motion.detach())
-            return float(photometric_loss(frames, depth, T_prev, T_next, K, ident, **kw))
+            return float(self.loss(frames, depth, T_prev, T_next, K, ident))
 
     def snapshot(self) -> dict[str, Any]:
         """The learning state a diverged round rolls back to (K, pose decoder, optimiser)."""

@@ -10,10 +10,7 @@ it, and so do the session and the replay. Nothing else keeps a copy.
 """
 from __future__ import annotations
 
-from typing import Any
-
-Camera = Any   # PinholeCamera, DistortedPinhole or FisheyeCamera: as_dict(), width, height, scaled(); the gate and
-#               the state take any of them
+from selfcal_ros.core.cameras.base import Camera
 
 
 def at_size(cam: Camera, size: tuple[int, int] | None) -> Camera:

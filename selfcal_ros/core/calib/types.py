@@ -5,12 +5,10 @@ from typing import Callable
 
 import torch
 
-from selfcal_ros.core.camera import PinholeCamera
-from selfcal_ros.core.fisheye_camera import FisheyeCamera
+from selfcal_ros.core.cameras.base import Camera
 
 DepthFn = Callable[[torch.Tensor], torch.Tensor]  # (B, 3, h, w) in [0, 1] -> (B, 1, h, w) z-depth
-# A pinhole K, or a fisheye camera (ucm / eucm / ds) with its native parameters; both at one image size.
-Camera = PinholeCamera | FisheyeCamera
+__all__ = ["Camera", "DepthFn", "fmt_camera"]
 
 
 def fmt_camera(cam: Camera) -> str:

@@ -46,10 +46,9 @@ class IntrinsicNet(nn.Module):
         self.camera_model = camera_model
         self.names = self.model.param_names
         self.fisheye = camera_model != "pinhole"
-        if nominal is not None and self.fisheye != isinstance(nominal, FisheyeCamera) or \
-                (self.fisheye and nominal is not None and nominal.model != camera_model):
-            got = getattr(nominal, "model", "pinhole")
-            raise UserError(f"a {camera_model} IntrinsicNet needs a {camera_model} nominal camera, got {got}")
+        if nominal is not None and nominal.model_name != camera_model:
+            raise UserError(f"a {camera_model} IntrinsicNet needs a {camera_model} nominal camera, got "
+                            f"{nominal.model_name}")
         # The lens' field of view (fisheye): where its image circle ends; not learned.
         self.fov_deg = float(getattr(nominal, "fov_deg", DEFAULT_FOV_DEG))
         self._lens: torch.Tensor | None = None
@@ -162,9 +161,8 @@ class IntrinsicNet(nn.Module):
 
     def set_camera(self, cam: PinholeCamera | FisheyeCamera) -> None:
         """Set the parameters from a camera (scaled to this net's resolution)."""
-        if self.fisheye != isinstance(cam, FisheyeCamera) or getattr(cam, "model", "pinhole") != self.camera_model:
-            got = getattr(cam, "model", "pinhole")
-            raise UserError(f"cannot set a {self.camera_model} IntrinsicNet from a {got} camera")
+        if cam.model_name != self.camera_model:
+            raise UserError(f"cannot set a {self.camera_model} IntrinsicNet from a {cam.model_name} camera")
         if self.fisheye:
             self.fov_deg = float(cam.fov_deg)
             self._lens = None

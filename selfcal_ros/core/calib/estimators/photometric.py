@@ -11,7 +11,6 @@ import torch
 from selfcal_ros.core.calib.estimators import NoProposal, Proposal, RoundInput
 from selfcal_ros.core.calib.estimators.triplets import TripletEstimator
 from selfcal_ros.core.calib.types import Camera
-from selfcal_ros.core.calib.view_loss import photometric_loss
 from selfcal_ros.core.gate import HoldReason
 from selfcal_ros.core.keyframes import Triplet
 
@@ -29,7 +28,6 @@ class PhotometricEstimator(TripletEstimator):
     def run_round(self, inp: RoundInput) -> Proposal | NoProposal:
         nets, cfg = self.nets, self.nets.config
         nets.fill_caches(inp.train + inp.held)
-        kw = nets.loss_kw()
         snapshot = nets.snapshot()
         losses, values, rots = [], [], []
         for step in range(cfg.steps_per_round):
@@ -37,7 +35,7 @@ class PhotometricEstimator(TripletEstimator):
             frames, depth, ident = nets.stack(batch)
             T_prev, T_next, rot = nets.poses(batch)
             K = nets.learned(len(batch))
-            loss = photometric_loss(frames, depth, T_prev, T_next, K, ident, **kw)
+            loss = nets.loss(frames, depth, T_prev, T_next, K, ident)
             if not torch.isfinite(loss):
                 return diverged(nets, snapshot, step, batch)
             nets.optimizer.zero_grad(set_to_none=True)

@@ -13,7 +13,6 @@ from selfcal_ros.core.calib.estimators import NoProposal, Proposal, RoundInput
 from selfcal_ros.core.calib.estimators.triplets import TripletEstimator
 from selfcal_ros.core.calib.nets import TripletNets
 from selfcal_ros.core.calib.types import Camera
-from selfcal_ros.core.calib.view_loss import photometric_loss
 from selfcal_ros.core.camera import PARAM_NAMES
 from selfcal_ros.core.keyframes import Triplet
 
@@ -106,7 +105,6 @@ class TripletBundleEstimator(TripletEstimator):
                 T[j, :, :3, 3] = torch.from_numpy(tr.t * scale)
                 T[j, :, 3, 3] = 1.0
             T = T.to(nets.device)
-            per = photometric_loss(frames, depth, T[:, 0], T[:, 1], nets.net_tensor(camera, len(part)), ident,
-                                   reduce=False, **nets.loss_kw())
+            per = nets.loss(frames, depth, T[:, 0], T[:, 1], nets.net_params(camera, len(part)), ident, reduce=False)
             total += float(per.sum())
         return total / len(batch)
