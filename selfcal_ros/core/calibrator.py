@@ -35,7 +35,7 @@ from selfcal_ros.core.calib.state import CalibrationState
 from selfcal_ros.core.calib.types import Camera, DepthFn, fmt_camera
 from selfcal_ros.core.calib.view_loss import identity_loss, photometric_loss
 from selfcal_ros.core.calib.window_estimator import WindowEstimator
-from selfcal_ros.core.camera import CameraModel, PARAM_NAMES, PinholeCamera, get_camera_model
+from selfcal_ros.core.camera import CameraModel, PARAM_NAMES, get_camera_model
 from selfcal_ros.core.distortion import NO_LENS, DistortedPinhole, LensDistortion
 from selfcal_ros.core.gate import ConfidenceGate, GateConfig, GateDecision, HoldReason
 from selfcal_ros.core.keyframes import Keyframe, KeyframeSelector, TripletBuffer, frame_problem
@@ -43,7 +43,7 @@ from selfcal_ros.core.pose_init import rotation_rates
 from selfcal_ros.errors import UserError
 
 __all__ = ["Camera", "CalibratorConfig", "DepthFn", "Estimate", "OnlineCalibrator", "check_distortion",
-           "identity_loss", "narrow_axes", "photometric_loss", "resize_nearest", "to_net_tensor"]
+           "identity_loss", "photometric_loss", "resize_nearest", "to_net_tensor"]
 
 
 @dataclass(frozen=True)
@@ -208,15 +208,9 @@ class OnlineCalibrator:
 
     def _reset_learning(self, start: Camera) -> None:
         """Every estimate restarts from `start`: the nets, the estimator, the learned path's history, the gate."""
-        cfg = self.config
-        # The principal-point hold is for the photometric estimator (free poses absorb a shift there); the bundle
-        # adjustment learns cy from a 29 deg tall image (measured, 8 seeds: median |cy| error 0.9 px from 2.7 px).
-        self.held_axes = (narrow_axes(start, cfg.min_principal_point_fov_deg)
-                          if self.estimator == "photometric" and not self.fisheye else ())
-        if isinstance(self.method, PhotometricEstimator):
-            self.method.held_axes = self.held_axes
-        self.nets.reset(start, self.held_axes)
         self.method.restart(start)
+        self.held_axes = self.method.held_axes
+        self.nets.reset(start, self.held_axes)
         if self.learning is not None:
             self.learning.restart()
         self.gate.reset()
@@ -447,18 +441,3 @@ class OnlineCalibrator:
         if self.learning is None:
             raise UserError(f"the learned path runs with estimator window, not {self.estimator}")
         return self.learning
-
-
-def narrow_axes(cam: PinholeCamera, min_fov_deg: float) -> tuple[str, ...]:
-    """Principal-point coordinates to hold: those whose axis spans less than `min_fov_deg` of field of view.
-
-    Why: with free poses a principal-point shift is nearly a rotation; only the perspective (second-order) part of
-    the flow tells them apart, and it grows with the squared field of view. On a KITTI-like 3.3:1 image (~81 deg
-    across, ~29 deg high) cy drifted from a 2.7 px error to +4..+7 px on synthetic turns while fx and cx converged,
-    so cy is held at its published value there (as SfM tools hold the principal point by default)."""
-    held = []
-    for name, c, f, size in (("cx", cam.cx, cam.fx, cam.width), ("cy", cam.cy, cam.fy, cam.height)):
-        fov = math.degrees(math.atan((c + 0.5) / f) + math.atan((size - 0.5 - c) / f))
-        if fov < min_fov_deg:
-            held.append(name)
-    return tuple(held)

@@ -57,6 +57,7 @@ class NoProposal:
 
 
 class Estimator(Protocol):
+    held_axes: tuple[str, ...]          # parameters held at the published value since the last restart
     def run_round(self, inp: RoundInput) -> Proposal | NoProposal:
         """One round on the worker thread."""
 
@@ -64,4 +65,4 @@ class Estimator(Protocol):
         """The A/B score of `camera` (any size) on the last round's held-out data: lower is better."""
 
     def restart(self, start: Camera) -> None:
-        """Learning restarts from `start` (a reset, a new reference)."""
+        """Learning restarts from `start` (a reset, a new reference); `held_axes` is set for it."""

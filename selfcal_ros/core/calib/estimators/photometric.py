@@ -11,6 +11,7 @@ import torch
 from selfcal_ros.core.calib.estimators import NoProposal, Proposal, RoundInput
 from selfcal_ros.core.calib.estimators.triplets import TripletEstimator
 from selfcal_ros.core.calib.types import Camera
+from selfcal_ros.core.camera import PinholeCamera
 from selfcal_ros.core.gate import HoldReason
 from selfcal_ros.core.keyframes import Triplet
 
@@ -63,3 +64,24 @@ class PhotometricEstimator(TripletEstimator):
     def held_out_loss(self, camera: Camera, held: list[Triplet]) -> float:
         self.nets.fill_caches(held)
         return self.nets.photometric_held_out(camera, held)
+
+    def restart(self, start: Camera) -> None:
+        super().restart(start)
+        # The principal-point hold is for this estimator (free poses absorb a shift here); the bundle adjustments
+        # learn cy from a 29 deg tall image (measured, 8 seeds: median |cy| error 0.9 px from 2.7 px).
+        self.held_axes = () if self.nets.fisheye else narrow_axes(start, self.nets.config.min_principal_point_fov_deg)
+
+
+def narrow_axes(cam: PinholeCamera, min_fov_deg: float) -> tuple[str, ...]:
+    """Principal-point coordinates to hold: those whose axis spans less than `min_fov_deg` of field of view.
+
+    Why: with free poses a principal-point shift is nearly a rotation; only the perspective (second-order) part of
+    the flow tells them apart, and it grows with the squared field of view. On a KITTI-like 3.3:1 image (~81 deg
+    across, ~29 deg high) cy drifted from a 2.7 px error to +4..+7 px on synthetic turns while fx and cx converged,
+    so cy is held at its published value there (as SfM tools hold the principal point by default)."""
+    held = []
+    for name, c, f, size in (("cx", cam.cx, cam.fx, cam.width), ("cy", cam.cy, cam.fy, cam.height)):
+        fov = math.degrees(math.atan((c + 0.5) / f) + math.atan((size - 0.5 - c) / f))
+        if fov < min_fov_deg:
+            held.append(name)
+    return tuple(held)

@@ -19,9 +19,9 @@ from selfcal_ros.core.keyframes import Triplet
 class TripletEstimator:
     """The aggregation; subclasses estimate one round and score held-out triplets."""
 
-    def __init__(self, nets: TripletNets, held_axes: tuple[str, ...] = ()) -> None:
+    def __init__(self, nets: TripletNets) -> None:
         self.nets = nets
-        self.held_axes = held_axes          # principal-point axes held (photometric, narrow field of view)
+        self.held_axes: tuple[str, ...] = ()    # principal-point axes held (photometric, narrow field of view)
         self.round_estimates: deque[Camera] = deque(maxlen=nets.config.aggregate_rounds)
         self._held: list[Triplet] = []
 

@@ -13,6 +13,7 @@ from selfcal_ros.core.gate import HoldReason
 
 
 class WindowRounds:
+    held_axes: tuple[str, ...] = ()      # the window holds what its rotation does not excite, round by round
     def __init__(self, window: WindowEstimator, depth_fn: DepthFn, config: Callable[[], CalibratorConfig]) -> None:
         self.window = window
         self.depth_fn = depth_fn
