@@ -22,7 +22,8 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from selfcal_ros.core.camera import PinholeCamera, PinholeModel  # noqa: E402
+from selfcal_ros.core.cameras.models import PinholeModel
+from selfcal_ros.core.cameras.pinhole import PinholeCamera  # noqa: E402
 from selfcal_ros.core.geometry import pinhole_params, warp  # noqa: E402
 from selfcal_ros.core.losses import ssim  # noqa: E402
 from selfcal_ros.core.model import ModelConfig, SelfCalModel  # noqa: E402

@@ -42,7 +42,7 @@ def main() -> int:
     ap.add_argument("--no-colmap", action="store_true")
     ap.add_argument("--out", default=str(REPO / "bench" / "results" / "distortion.json"))
     args = ap.parse_args()
-    from selfcal_ros.core.distortion import LensDistortion
+    from selfcal_ros.core.cameras.distorted import LensDistortion
     from selfcal_ros.data.synthetic import generate, write_bag
 
     import yaml

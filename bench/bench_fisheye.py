@@ -57,8 +57,8 @@ def _triplets(seq, targets: list[int]):
 
 
 def _nominal(seq, error: float):
-    from selfcal_ros.core.camera import PinholeCamera
-    from selfcal_ros.core.fisheye_camera import FisheyeCamera
+    from selfcal_ros.core.cameras.pinhole import PinholeCamera
+    from selfcal_ros.core.cameras.fisheye import FisheyeCamera
 
     if seq.camera_model == "pinhole":
         K = seq.K
@@ -78,7 +78,7 @@ def k_only(seq, error: float, max_iter: int) -> dict:
     model = SelfCalModel(cfg, _nominal(seq, error))
     if seq.camera_model != "pinhole":
         # The image circle measured from the frames (as a deployment would), not derived from the off nominal.
-        from selfcal_ros.core.fisheye_camera import lens_mask_from_images
+        from selfcal_ros.core.cameras.fisheye import lens_mask_from_images
         model.intrinsics.set_lens_mask(lens_mask_from_images(seq.images))
     frames, depth, pose = _triplets(seq, list(range(1, len(seq.images) - 1)))
     opt = torch.optim.LBFGS(model.intrinsics.trainable_parameters(), lr=1.0, max_iter=max_iter,
@@ -169,7 +169,7 @@ def depth_quality(loaded, W: int, H: int, NW: int, NH: int, frames: int = 6) -> 
 def online(args, out: dict) -> None:
     """The `online` section: ablation of the fisheye replay path, and the round time fisheye vs pinhole."""
     from selfcal_ros.core.calibrator import CalibratorConfig, OnlineCalibrator
-    from selfcal_ros.core.camera import PinholeCamera
+    from selfcal_ros.core.cameras.pinhole import PinholeCamera
     from selfcal_ros.data.synthetic import generate
     from selfcal_ros.loading import load_model
     from selfcal_ros.params import defaults
@@ -264,7 +264,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     torch.set_num_threads(2)
     torch.manual_seed(0)
-    from selfcal_ros.core.fisheye_camera import FisheyeCamera
+    from selfcal_ros.core.cameras.fisheye import FisheyeCamera
     from selfcal_ros.core.model import ModelConfig, SelfCalModel
     from selfcal_ros.data.synthetic import SyntheticRenderer, generate
 

@@ -37,7 +37,7 @@ OFF = [("turns", s, 640, 192, False, 0.15) for s in (0, 1, 2, 13, 5, 6, 7)] \
 def _case(spec: tuple) -> dict:
     """(label, seed, width, height, lens, nominal error, parameter overrides) -> one replay's row."""
     label, seed, w, h, lens, err, over = spec
-    from selfcal_ros.core.distortion import LensDistortion
+    from selfcal_ros.core.cameras.distorted import LensDistortion
     from selfcal_ros.data.synthetic import generate, write_bag
 
     d = LensDistortion("plumb_bob", LENS) if lens else None

@@ -190,7 +190,7 @@ def bench_latency(model: str, rates: list[float], seconds: float, transport: str
 
 def bench_rss(model: str, frames: int) -> dict:
     """RSS after every round of a long replay (a bounded buffer should keep it flat)."""
-    from selfcal_ros.core.camera import PinholeCamera
+    from selfcal_ros.core.cameras.pinhole import PinholeCamera
     from selfcal_ros.data.bags import read_camera_info, read_frames
     from selfcal_ros.loading import calibrator_from_params
 

@@ -41,7 +41,7 @@ def learned_round_ms(device: str, net: tuple[int, int], rounds: int) -> list[flo
     """Wall ms of `rounds` learned rounds (calibrator.learning.round) after two warm-up window rounds."""
     import torch
 
-    from selfcal_ros.core.camera import PinholeCamera
+    from selfcal_ros.core.cameras.pinhole import PinholeCamera
     from selfcal_ros.data.synthetic import generate
     from selfcal_ros.loading import calibrator_from_params
     from selfcal_ros.params import defaults

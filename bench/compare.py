@@ -109,12 +109,13 @@ def make_bag(d: Dataset, work: Path, env: dict[str, str]) -> Path:
     import cv2
 
     from selfcal_ros.data.bags import write_sequence_bag
-    from selfcal_ros.data.camerainfo import camera_info_dict, perturb_K, scale_K
+    from selfcal_ros.core.cameras.pinhole import PinholeCamera
+    from selfcal_ros.data.camerainfo import camera_info_dict, perturb_K
     from selfcal_ros.data.kitti import load_drive
 
     drive = load_drive(KITTI_DRIVE, 2)
     size = (d.width, d.height)
-    K = scale_K(drive.K, (drive.width, drive.height), size)
+    K = PinholeCamera.from_K(drive.K, drive.width, drive.height).scaled(*size).K
     frames = ((int(s), cv2.resize(img, size, interpolation=cv2.INTER_AREA))
               for s, img, _ in zip(drive.stamps_ns, drive.images(), range(d.frames)))
     write_sequence_bag(bag, frames, camera_info_dict(perturb_K(K, NOMINAL_ERROR, d.seed), *size, drive.frame_id),

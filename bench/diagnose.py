@@ -146,7 +146,7 @@ def selfcal_ablation(rows: list[dict[str, Any]], work: Path, quick: bool = False
         return None
     import torch
 
-    from selfcal_ros.core.camera import PinholeCamera
+    from selfcal_ros.core.cameras.pinhole import PinholeCamera
     from selfcal_ros.data.synthetic import generate
 
     torch.set_num_threads(2)

@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from selfcal_ros.core.calib.tracks import _LK, normalise_grey
-from selfcal_ros.core.distortion import LensDistortion
+from selfcal_ros.core.cameras.distorted import LensDistortion
 from selfcal_ros.data.synthetic import generate
 
 

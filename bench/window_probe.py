@@ -20,8 +20,8 @@ import torch
 
 from selfcal_ros.core.calib.tracks import TrackerConfig, WindowTracker
 from selfcal_ros.core.calib.window_estimator import NoEvidence, WindowEstimator
-from selfcal_ros.core.camera import PinholeCamera
-from selfcal_ros.core.distortion import DistortedPinhole, LensDistortion
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
+from selfcal_ros.core.cameras.distorted import DistortedPinhole, LensDistortion
 from selfcal_ros.core.keyframes import Keyframe
 from selfcal_ros.data.synthetic import generate
 

@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
 from selfcal_ros.errors import UserError
 
 

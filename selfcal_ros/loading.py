@@ -14,7 +14,7 @@ import torch
 
 from selfcal_ros.assets_path import default_model_path
 from selfcal_ros.core.calibrator import Camera, CalibratorConfig, DepthFn, OnlineCalibrator
-from selfcal_ros.core.distortion import LensDistortion
+from selfcal_ros.core.cameras.distorted import LensDistortion
 from selfcal_ros.errors import UserError
 
 

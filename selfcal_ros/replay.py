@@ -16,11 +16,11 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-from selfcal_ros.core.camera import PARAM_NAMES
+from selfcal_ros.core.cameras.models import PARAM_NAMES
 from selfcal_ros.core.cameras.base import Camera
 from selfcal_ros.core.cameras.registry import camera_from_info
-from selfcal_ros.core.distortion import NO_LENS, DistortedPinhole, LensDistortion
-from selfcal_ros.core.fisheye_camera import EQUIDISTANT, FisheyeCamera
+from selfcal_ros.core.cameras.distorted import NO_LENS, DistortedPinhole, LensDistortion
+from selfcal_ros.core.cameras.fisheye import EQUIDISTANT
 from selfcal_ros.errors import UserError
 
 
@@ -43,9 +43,9 @@ def _camera(info: dict, camera_model: str, bag: str | Path) -> Camera:
 
 def _equidistant(cam: Camera | None) -> dict[str, Any] | None:
     """K, D and the RMS fit residual (px) of the equidistant CameraInfo the node publishes for a fisheye camera."""
-    if not isinstance(cam, FisheyeCamera):
+    info, rms = cam.camera_info_and_residual() if cam is not None else (None, None)
+    if rms is None:                                     # a pinhole: its CameraInfo is exact, no fit
         return None
-    info, rms = cam.camera_info_and_residual()
     return {"distortion_model": EQUIDISTANT, "k": info["k"], "d": info["d"], "fit_rms_px": rms}
 
 
@@ -81,12 +81,12 @@ def replay(bag: str | Path, params: dict[str, Any], log: Callable[[str], None] |
     nominal = _camera(info, camera_model, bag)
     truth_info = read_camera_info(bag, TRUTH_TOPIC)
     truth = _camera(truth_info, camera_model, bag) if truth_info else None
-    if log and isinstance(nominal, FisheyeCamera):
+    if log and nominal.fit_rms_px is not None:
         log(f"nominal {EQUIDISTANT} camera_info converted to {camera_model}: "
             + " ".join(f"{k} {v:.4f}" for k, v in nominal.as_dict().items()) + f" (fit RMS {nominal.fit_rms_px:.3f} px)")
     lens = LensDistortion.from_camera_info(info) if camera_model == "pinhole" else None
     cal = calibrator_from_params(params, nominal, distortion=lens)
-    if truth is not None and isinstance(cal.nominal, DistortedPinhole):   # refine_distortion: k1, k2 are judged too
+    if truth is not None and cal.nominal.lens is not None:   # refine_distortion: k1, k2 are judged too
         truth = DistortedPinhole.of(truth, LensDistortion.from_camera_info(truth_info) or NO_LENS)
     schedule = RoundSchedule.from_params(params, live=False)
     published: list[dict[str, Any]] = []
@@ -144,19 +144,19 @@ def replay(bag: str | Path, params: dict[str, Any], log: Callable[[str], None] |
             "initial_error": _error(initial, truth_img) if truth_img else None,
             "published": published, "gate": gate, "events": events, "damage": damage,
             "camera_model": camera_model,
-            "nominal_fit_rms_px": getattr(nominal, "fit_rms_px", None),   # equidistant -> model conversion
+            "nominal_fit_rms_px": nominal.fit_rms_px,   # equidistant -> model conversion
             "equidistant": _equidistant(final),
             # what the node publishes with the K: the nominal's D, held, or the refined one (pinhole)
             "distortion": _distortion(final or cal.published, lens)}
 
 
 def _distortion(cam: Camera, held) -> dict[str, Any] | None:
-    lens = cam.lens if isinstance(cam, DistortedPinhole) else held
+    lens = cam.lens or held
     return {"model": lens.model, "d": list(lens.coeffs)} if lens else None
 
 
 def write_report(report: dict[str, Any], path: str | Path) -> None:
-    from selfcal_ros.core.camera import atomic_write_text
+    from selfcal_ros.core.files import atomic_write_text
 
     def clean(v: Any) -> Any:  # JSON has no NaN
         if isinstance(v, float) and not math.isfinite(v):

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from selfcal_ros.core.bundle import Tracks, _residuals, bundle_adjust
-from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
 from selfcal_ros.core.pose_init import pnp_inliers
 
 W, H = 640, 192
@@ -140,7 +140,7 @@ def test_calibrator_bundle_estimator_on_rendered_turns():
     import torch
 
     from selfcal_ros.core.calibrator import CalibratorConfig, OnlineCalibrator
-    from selfcal_ros.core.camera import PinholeCamera
+    from selfcal_ros.core.cameras.pinhole import PinholeCamera
     from selfcal_ros.core.model import ModelConfig, SelfCalModel
     from selfcal_ros.data.synthetic import generate
 
@@ -204,7 +204,7 @@ def test_fisheye_bundle_recovers_the_focal_length_and_principal_point(model):
     off in focal length and a few pixels in the principal point, the shape held at its true value (the
     calibrator's default): fx within 0.1 %, cx, cy within 0.1 px. With the shape free too, the exact data still
     pin everything (the shape within 0.01)."""
-    from selfcal_ros.core.fisheye_camera import FisheyeCamera
+    from selfcal_ros.core.cameras.fisheye import FisheyeCamera
 
     truth = FisheyeCamera.default(model, 640, 480)
     v = truth.as_dict()

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from selfcal_ros.core.calibrator import CalibratorConfig, OnlineCalibrator
-from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
 from selfcal_ros.core.gate import GateConfig
 from selfcal_ros.core.model import ModelConfig, SelfCalModel
 

@@ -9,8 +9,9 @@ import pytest
 import torch
 import yaml
 
-from selfcal_ros.core.camera import (CameraModel, PinholeCamera, PinholeModel, get_camera_model,
-                                     read_camera_info_yaml, write_camera_info_yaml)
+from selfcal_ros.core.cameras.calib_file import read_camera_info_yaml, write_camera_info_yaml
+from selfcal_ros.core.cameras.models import CameraModel, PinholeModel, get_camera_model
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
 from selfcal_ros.errors import UserError
 
 CAM = PinholeCamera(640, 192, 370.0, 372.0, 320.5, 96.25)

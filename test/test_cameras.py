@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 import torch
 
-from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
 from selfcal_ros.core.cameras import Camera
 from selfcal_ros.core.cameras.base import Camera as Base
 from selfcal_ros.core.cameras.registry import CAMERA_TYPES, camera_from_info, camera_from_values, camera_type
-from selfcal_ros.core.distortion import DistortedPinhole, LensDistortion
-from selfcal_ros.core.fisheye_camera import FisheyeCamera
+from selfcal_ros.core.cameras.distorted import DistortedPinhole, LensDistortion
+from selfcal_ros.core.cameras.fisheye import FisheyeCamera
 from selfcal_ros.errors import UserError
 
 

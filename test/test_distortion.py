@@ -1,4 +1,4 @@
-"""Lens distortion (core/distortion.py): CameraInfo D read and refused, points undistorted and distorted as OpenCV
+"""Lens distortion (core/cameras/distorted.py): CameraInfo D read and refused, points undistorted and distorted as OpenCV
 does, the published P checked against cv2.undistortPoints / cv2.projectPoints, and the synthetic renderer's
 distorted frames consistent with their pinhole twins."""
 from __future__ import annotations
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import yaml
 
-from selfcal_ros.core.camera import PinholeCamera
-from selfcal_ros.core.distortion import LensDistortion
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
+from selfcal_ros.core.cameras.distorted import LensDistortion
 from selfcal_ros.data.synthetic import generate
 from selfcal_ros.errors import UserError
 
@@ -129,7 +129,7 @@ def test_exact_tracks_through_a_k3_or_rational_lens_give_back_the_true_K(info, r
     rational lens 10x a round)."""
     from selfcal_ros.core.calib.tracks import FrameTracks, WindowTracker
     from selfcal_ros.core.calib.window_ba import CalKind, WindowBundle, WindowConfig
-    from selfcal_ros.core.distortion import rim_radius
+    from selfcal_ros.core.cameras.distorted import rim_radius
     from test_window import _exact_tracks
 
     seq = generate("turns", 30, 0, 640, 192)

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from selfcal_ros.core.camera import PinholeCamera
-from selfcal_ros.core.distortion import DistortedPinhole, LensDistortion
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
+from selfcal_ros.core.cameras.distorted import DistortedPinhole, LensDistortion
 from selfcal_ros.core.gate import ConfidenceGate, GateConfig
 from selfcal_ros.data.synthetic import generate
 from test_node_services import tiny_model  # noqa: F401  (fixture)

@@ -7,7 +7,8 @@ import torch
 
 from selfcal_ros.core.calib.estimators import Estimator, NoProposal, Proposal, RoundInput
 from selfcal_ros.core.calibrator import CalibratorConfig, OnlineCalibrator
-from selfcal_ros.core.camera import PARAM_NAMES, PinholeCamera
+from selfcal_ros.core.cameras.models import PARAM_NAMES
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
 from selfcal_ros.core.model import ModelConfig, SelfCalModel
 
 torch.set_num_threads(1)

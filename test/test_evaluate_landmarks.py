@@ -7,7 +7,7 @@ import json
 import numpy as np
 
 from conftest import run_cli
-from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
 from selfcal_ros.data.synthetic import generate
 from selfcal_ros.evaluate.landmarks import landmark_depths, sparse_depth_metrics
 

@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 import torch
 
-from selfcal_ros.core.camera import get_camera_model
-from selfcal_ros.core.fisheye import DoubleSphereModel, EUCMModel, KannalaBrandtModel, UCMModel
-from selfcal_ros.core.fisheye_camera import FisheyeCamera
-from selfcal_ros.core.fisheye_fit import fit_equidistant, valid_rays
+from selfcal_ros.core.cameras.models import get_camera_model
+from selfcal_ros.core.cameras.fisheye_models import DoubleSphereModel, EUCMModel, KannalaBrandtModel, UCMModel
+from selfcal_ros.core.cameras.fisheye import FisheyeCamera
+from selfcal_ros.core.cameras.fisheye_fit import fit_equidistant, valid_rays
 from selfcal_ros.errors import UserError
 
 torch.set_num_threads(2)
@@ -225,7 +225,7 @@ def test_a_fisheye_camera_info_is_refused_for_pinhole_by_the_node_and_the_replay
 
 
 def test_calibration_yaml_keeps_native_parameters_and_reads_as_equidistant(tmp_path):
-    from selfcal_ros.core.camera import read_camera_info_yaml
+    from selfcal_ros.core.cameras.calib_file import read_camera_info_yaml
 
     cam = FisheyeCamera.default("ds", 96, 72, fov_deg=185.0)
     rms = cam.save_yaml(tmp_path / "cam.yaml", "front")

@@ -14,9 +14,10 @@ import torch
 import yaml
 
 from conftest import run_cli
-from selfcal_ros.core.camera import PinholeCamera, read_camera_info_yaml
+from selfcal_ros.core.cameras.calib_file import read_camera_info_yaml
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
 from selfcal_ros.core.cameras.registry import camera_from_info
-from selfcal_ros.core.fisheye_camera import YAML_KEY, FisheyeCamera
+from selfcal_ros.core.cameras.fisheye import YAML_KEY, FisheyeCamera
 from selfcal_ros.core.gate import ConfidenceGate, GateConfig, observability
 from selfcal_ros.data.synthetic import generate
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from selfcal_ros.core.fisheye_camera import FisheyeCamera, lens_mask_from_images
+from selfcal_ros.core.cameras.fisheye import FisheyeCamera, lens_mask_from_images
 from selfcal_ros.core.model import ModelConfig, SelfCalModel
 from selfcal_ros.core.networks import IntrinsicNet
 from selfcal_ros.data.synthetic import generate

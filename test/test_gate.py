@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import pytest
 
-from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
 from selfcal_ros.core.gate import ConfidenceGate, GateConfig, observability
 
 NOMINAL = PinholeCamera(640, 192, 420.0, 420.0, 320.0, 96.0)

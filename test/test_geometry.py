@@ -6,7 +6,7 @@ import math
 import pytest
 import torch
 
-from selfcal_ros.core.camera import CameraModel, PinholeModel
+from selfcal_ros.core.cameras.models import CameraModel, PinholeModel
 from selfcal_ros.core.geometry import (axis_angle_to_matrix, backproject, intrinsics_inverse, matrix_to_axis_angle,
                                        pinhole_params, pose_from_axisangle_translation, project, skew, transform,
                                        warp)

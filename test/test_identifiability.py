@@ -13,7 +13,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from selfcal_ros.core.camera import PinholeCamera, PinholeModel
+from selfcal_ros.core.cameras.models import PinholeModel
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
 from selfcal_ros.core.geometry import pinhole_params, warp
 from selfcal_ros.core.losses import min_reprojection, photometric
 from selfcal_ros.core.model import ModelConfig, SelfCalModel

@@ -76,8 +76,9 @@ def test_grey_camera_converts_to_mono8(kitti_drive, tmp_path):
     assert frames[1].stamp_ns - frames[0].stamp_ns == 100_000_000
     assert frames[0].stamp_ns == 1317042145_123456789         # 2011-09-26 13:02:25.123456789 UTC, exact
     K = _fx_fy_cx_cy(read_camera_info(out, TRUTH_TOPIC))
-    np.testing.assert_allclose(K, [721.5377 * 414 / 1242, 721.5377 * 125 / 375, 609.5593 * 414 / 1242,
-                                   172.8540 * 125 / 375])
+    # Resized with the image by the pixel-centre rule (Camera.scaled), as cv2.resize maps pixels.
+    np.testing.assert_allclose(K, [721.5377 * 414 / 1242, 721.5377 * 125 / 375, (609.5593 + 0.5) * 414 / 1242 - 0.5,
+                                   (172.8540 + 0.5) * 125 / 375 - 0.5])
 
 
 def test_bad_kitti_folders_give_one_clear_line(kitti_drive, tmp_path):

@@ -11,7 +11,7 @@ import torch
 from selfcal_ros.core.calib.learned import (Corners, bundle_rotations, corner_reprojection, disagreement,
                                             learned_sigma, triplet_corners)
 from selfcal_ros.core.calib.tracks import FrameTracks, WindowTracker
-from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
 from selfcal_ros.core.gate import HoldReason
 from test_node_services import tiny_model  # noqa: F401  (fixture)
 

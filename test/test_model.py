@@ -6,7 +6,7 @@ import pickle
 import pytest
 import torch
 
-from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
 from selfcal_ros.core.model import CHECKPOINT_FORMAT, ModelConfig, SelfCalModel, read_checkpoint
 from selfcal_ros.errors import UserError
 

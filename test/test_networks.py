@@ -4,7 +4,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
 from selfcal_ros.core.networks import DepthDecoder, IntrinsicNet, PoseDecoder, ResnetEncoder
 from selfcal_ros.errors import UserError
 

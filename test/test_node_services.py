@@ -14,7 +14,7 @@ import pytest
 import yaml
 
 from conftest import BIN, REPO, wait_for
-from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
 
 HELPER = str(Path(__file__).with_name("ros_helper.py"))
 NOMINAL = (640, 192, 420.0, 410.0, 300.0, 100.0)

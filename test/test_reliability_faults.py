@@ -21,7 +21,7 @@ from ros_helper import image_msg, in_process_node, info_msg  # noqa: E402
 from test_node_services import HELPER, tiny_model  # noqa: E402,F401  (fixture)
 from test_reliability_input import frames  # noqa: E402,F401  (fixture; ros_ctx comes from conftest)
 
-from selfcal_ros.core.camera import PinholeCamera  # noqa: E402
+from selfcal_ros.core.cameras.pinhole import PinholeCamera  # noqa: E402
 
 W, H = 320, 96
 SAVED = PinholeCamera(W, H, 185.5, 184.0, 158.0, 47.0)
@@ -124,7 +124,7 @@ import json, sys
 import torch
 import selfcal_ros.core.calibrator as C
 import selfcal_ros.core.calib.nets as P
-from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
 from selfcal_ros.core.model import ModelConfig, SelfCalModel
 from selfcal_ros.data.synthetic import generate
 
@@ -232,7 +232,7 @@ def test_node_reports_a_diverged_round_and_publishes_nothing(ros_ctx, tiny_model
 WRITER = r"""
 import os, signal, sys
 from pathlib import Path
-from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
 
 path, point, sig = Path(sys.argv[1]), sys.argv[2], int(sys.argv[3])
 real_fsync, real_replace = os.fsync, os.replace

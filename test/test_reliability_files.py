@@ -22,7 +22,7 @@ from conftest import BIN, wait_for  # noqa: E402
 from ros_helper import in_process_node, info_msg  # noqa: E402
 from test_node_services import HELPER, tiny_model  # noqa: E402,F401  (fixture)
 
-from selfcal_ros.core.camera import PinholeCamera  # noqa: E402
+from selfcal_ros.core.cameras.pinhole import PinholeCamera  # noqa: E402
 
 SAVED = PinholeCamera(640, 192, 377.5, 371.25, 311.0, 90.5)
 NOMINAL = (640, 192, 420.0, 410.0, 300.0, 100.0)

@@ -12,7 +12,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).parent))
 from test_node_services import tiny_model  # noqa: E402,F401  (fixture)
 
-from selfcal_ros.core.camera import PinholeCamera  # noqa: E402
+from selfcal_ros.core.cameras.pinhole import PinholeCamera  # noqa: E402
 from selfcal_ros.core.gate import HoldReason  # noqa: E402
 from selfcal_ros.params import defaults  # noqa: E402
 from selfcal_ros.session import (CalibrationSession, CalibrationStore, Resumed, RoundSchedule,  # noqa: E402

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from conftest import run_cli
-from selfcal_ros.core.fisheye_camera import FisheyeCamera
+from selfcal_ros.core.cameras.fisheye import FisheyeCamera
 from selfcal_ros.data.bags import INFO_TOPIC, TRUTH_TOPIC, read_camera_info, read_frames
 from selfcal_ros.data.scene import SKY_RANGE_M
 from selfcal_ros.data.synthetic import generate

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from selfcal_ros.cli import build_parser, main
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
 from selfcal_ros.core.model import ModelConfig, SelfCalModel
 from selfcal_ros.train.ddp import init_distributed
 from selfcal_ros.train.loop import Trainer
@@ -119,6 +120,30 @@ def test_kitti_split_triplets_and_calibrated_k(tmp_path, kitti_drive):
         kitti_clips(root, split)
 
 
+def test_kitti_images_resized_after_rectification_carry_a_rescaled_k(tmp_path, kitti_drive):
+    """Images smaller than the calibration's S_rect: the clip's K follows them by the pixel-centre rule."""
+    import shutil
+
+    import cv2
+
+    from selfcal_ros.train.kitti_source import kitti_clips
+
+    date = tmp_path / "2011_09_26"
+    out = date / kitti_drive.name / "image_02" / "data"
+    out.mkdir(parents=True)
+    shutil.copy(kitti_drive.parent / "calib_cam_to_cam.txt", date)
+    for i in range(3):
+        img = cv2.imread(str(kitti_drive / "image_02" / "data" / f"{i:010d}.png"))
+        cv2.imwrite(str(out / f"{i:010d}.png"), cv2.resize(img, (621, 188), interpolation=cv2.INTER_AREA))
+    split = tmp_path / "split.txt"
+    split.write_text(f"2011_09_26/{kitti_drive.name} 1 l\n")
+    cam = kitti_clips(tmp_path, split)[0].camera
+    full = PinholeCamera(1242, 375, 721.5377, 721.5377, 609.5593, 172.8540)
+    assert (cam.width, cam.height) == (621, 188)
+    np.testing.assert_allclose([cam.fx, cam.fy, cam.cx, cam.cy], [full.scaled(621, 188).fx, full.scaled(621, 188).fy,
+                               (609.5593 + 0.5) / 2 - 0.5, (172.8540 + 0.5) * 188 / 375 - 0.5], rtol=1e-9)
+
+
 def test_synthetic_and_real_frames_train_together(tmp_path, kitti_drive):
     """--data synthetic,kitti: the real triplets come --real-repeat times over, depth supervision reaches only the
     synthetic ones (a real triplet's depth is zeros and left out of the loss), and one training step runs on the
@@ -168,7 +193,7 @@ def test_bag_clips_carry_nominal_and_true_k(tmp_path):
 def _train_from_15_percent_wrong(tmp_path, *flags: str, frames: int = 12) -> tuple[float, float, float]:
     """`selfcal train --init <bundled>` with K 15 % too long on synthetic `turns` it never saw -> (fx error
     before, after, learned cy error px)."""
-    from selfcal_ros.core.camera import PinholeCamera
+    from selfcal_ros.core.cameras.pinhole import PinholeCamera
     from selfcal_ros.core.model import read_checkpoint
     from selfcal_ros.data.synthetic import default_K
     from selfcal_ros.train import default_model_path

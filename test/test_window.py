@@ -19,7 +19,7 @@ import yaml
 from conftest import REPO, run_cli
 from selfcal_ros.core.calib.tracks import FrameTracks, WindowTracker
 from selfcal_ros.core.calib.window_ba import WindowBundle, WindowConfig
-from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
 from selfcal_ros.data.synthetic import generate
 
 

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from selfcal_ros.core.calibrator import CalibratorConfig, Estimate, OnlineCalibrator
-from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
 from selfcal_ros.core.gate import HoldReason
 from selfcal_ros.core.model import ModelConfig, SelfCalModel
 from selfcal_ros.data.synthetic import generate

@@ -6,7 +6,7 @@ import dataclasses
 import pytest
 import torch
 
-from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
 from selfcal_ros.core.model import ModelConfig, SelfCalModel
 from selfcal_ros.data.synthetic import default_K
 

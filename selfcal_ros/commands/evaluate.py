@@ -104,7 +104,7 @@ def _landmarks(args: argparse.Namespace, model, ckpt: str, device) -> int:
     import cv2
     import torch
 
-    from selfcal_ros.core.camera import PinholeCamera
+    from selfcal_ros.core.cameras.pinhole import PinholeCamera
     from selfcal_ros.data.kitti import load_drive, load_image
     from selfcal_ros.errors import UserError
     from selfcal_ros.evaluate.landmarks import landmark_depths, sparse_depth_metrics

@@ -74,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
     from tqdm import tqdm
 
-    from selfcal_ros.core.distortion import LensDistortion
+    from selfcal_ros.core.cameras.distorted import LensDistortion
     from selfcal_ros.data.bags import write_sequence_bag
     from selfcal_ros.data.synthetic import FRAME_ID, SyntheticRenderer, SyntheticSequence, write_kitti
     from selfcal_ros.errors import UserError

@@ -23,7 +23,8 @@ from typing import Any, Callable
 import cv2
 import numpy as np
 
-from selfcal_ros.core.camera import PARAM_NAMES, PinholeCamera
+from selfcal_ros.core.cameras.models import PARAM_NAMES
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
 from selfcal_ros.core.pose_init import MIN_POINTS, pnp_inliers
 
 # (tracks, camera parameters (P,), R (2, 3, 3), t (2, 3), log depth (N,), jac, need) -> r (N, 4), ok (N, 4), and with
@@ -124,7 +125,7 @@ def track_triplet(greys: tuple[np.ndarray, np.ndarray, np.ndarray], depth: np.nd
     greys: (prev, cur, next) (H, W) uint8 at the tracking resolution; depth (h, w) of cur at any size (z-depth;
     a fisheye's range); camera at the tracking resolution; lens (H, W) bool image circle (fisheye). Pinhole: only
     the corners that are PnP inliers in both neighbours are kept (moving objects and bad tracks fall out here)."""
-    if not isinstance(camera, PinholeCamera):
+    if camera.model_name != "pinhole":
         from selfcal_ros.core.bundle_fisheye import track_triplet_model
 
         return track_triplet_model(greys, depth, camera, max_points, lens)
@@ -283,7 +284,7 @@ def bundle_adjust(tracks: list[Tracks], camera: Any, free: tuple[str, ...] = ("f
 
 def _model_of(camera: Any) -> tuple[ResidualFn, tuple[str, ...], dict[str, tuple[float, float]]]:
     """-> (residual function, parameter names, open domain of the shape parameters) for the camera's model."""
-    if isinstance(camera, PinholeCamera):
+    if camera.model_name == "pinhole":
         return _residuals, PARAM_NAMES, {}
     from selfcal_ros.core.bundle_fisheye import model_residuals
 
@@ -293,7 +294,7 @@ def _model_of(camera: Any) -> tuple[ResidualFn, tuple[str, ...], dict[str, tuple
 
 def _camera_like(camera: Any, names: tuple[str, ...], params: np.ndarray) -> Any:
     values = dict(zip(names, params.tolist()))
-    if isinstance(camera, PinholeCamera):
+    if camera.model_name == "pinhole":
         return PinholeCamera(camera.width, camera.height, **values)
     return type(camera).from_dict(camera.model, camera.width, camera.height, values, camera.fov_deg)
 

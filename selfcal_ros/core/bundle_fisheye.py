@@ -3,7 +3,7 @@ and a PnP start on rays.
 
 Depth here is the range along the model's unit ray (as the fisheye warp uses it). Jacobians: the pose and depth
 parts are analytic given d(pixel)/dY, which, like d(residual)/d(parameters), comes from forward differences of
-the model's own project / unproject (float64, steps ~1e-6 of each value): any model of core/fisheye.py works
+the model's own project / unproject (float64, steps ~1e-6 of each value): any model of cameras/fisheye_models.py works
 without hand-derived derivatives, at the cost of 3 + P extra projections per source and iteration.
 """
 from __future__ import annotations

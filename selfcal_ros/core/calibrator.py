@@ -35,8 +35,8 @@ from selfcal_ros.core.calib.state import CalibrationState
 from selfcal_ros.core.calib.types import Camera, DepthFn, fmt_camera
 from selfcal_ros.core.calib.view_loss import identity_loss, photometric_loss
 from selfcal_ros.core.calib.window_estimator import WindowEstimator
-from selfcal_ros.core.camera import CameraModel, PARAM_NAMES, get_camera_model
-from selfcal_ros.core.distortion import NO_LENS, DistortedPinhole, LensDistortion
+from selfcal_ros.core.cameras.models import CameraModel, PARAM_NAMES, get_camera_model
+from selfcal_ros.core.cameras.distorted import NO_LENS, DistortedPinhole, LensDistortion
 from selfcal_ros.core.gate import ConfidenceGate, GateConfig, GateDecision, HoldReason
 from selfcal_ros.core.keyframes import Keyframe, KeyframeSelector, TripletBuffer, frame_problem
 from selfcal_ros.core.pose_init import rotation_rates
@@ -137,7 +137,6 @@ class OnlineCalibrator:
         self.nets = TripletNets(model, cfg, self.device, self.camera_model, depth_fn, self._lens_mask,
                                 lambda: self.published)
         self.model = self.nets.model
-        self.held_axes: tuple[str, ...] = ()
         self.learning: OnlineLearning | None = None
         if self.estimator == "window":
             self.method: Estimator = WindowRounds(self.window, self.nets.predict_depth, lambda: self.config)
@@ -202,14 +201,18 @@ class OnlineCalibrator:
     def _lensed(self, cam: Camera | None) -> Camera | None:
         """With refine_distortion, a pinhole camera carries its lens: its own when it has one, else the held D
         (a zero D without one). Unchanged otherwise."""
-        if cam is None or not self.config.refine_distortion or isinstance(cam, DistortedPinhole):
+        if cam is None or not self.config.refine_distortion or cam.lens is not None:
             return cam
         return DistortedPinhole.of(cam, self.window.distortion or NO_LENS)
+
+    @property
+    def held_axes(self) -> tuple[str, ...]:
+        """The parameters the estimator holds at the published value (its own, set at each restart)."""
+        return self.method.held_axes
 
     def _reset_learning(self, start: Camera) -> None:
         """Every estimate restarts from `start`: the nets, the estimator, the learned path's history, the gate."""
         self.method.restart(start)
-        self.held_axes = self.method.held_axes
         self.nets.reset(start, self.held_axes)
         if self.learning is not None:
             self.learning.restart()

@@ -28,7 +28,7 @@ from enum import Enum
 from typing import Callable
 
 from selfcal_ros.core.calib.state import Camera, CalibrationState
-from selfcal_ros.core.camera import PARAM_NAMES
+from selfcal_ros.core.cameras.models import PARAM_NAMES
 
 
 @dataclass(frozen=True)

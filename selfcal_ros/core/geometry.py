@@ -10,8 +10,8 @@ from typing import TYPE_CHECKING
 import torch
 import torch.nn.functional as F
 
-if TYPE_CHECKING:   # core/camera.py's PinholeModel folds its warp with intrinsics_inverse (below)
-    from selfcal_ros.core.camera import CameraModel
+if TYPE_CHECKING:   # cameras/models.py's PinholeModel folds its warp with intrinsics_inverse (below)
+    from selfcal_ros.core.cameras.models import CameraModel
 
 
 def pixel_grid(height: int, width: int, dtype: torch.dtype = torch.float32,

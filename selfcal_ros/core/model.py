@@ -11,8 +11,10 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from selfcal_ros.core.camera import PinholeCamera, atomic_write_bytes, get_camera_model
-from selfcal_ros.core.fisheye_camera import FisheyeCamera
+from selfcal_ros.core.cameras.models import get_camera_model
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
+from selfcal_ros.core.files import atomic_write_bytes
+from selfcal_ros.core.cameras.fisheye import FisheyeCamera
 from selfcal_ros.core.geometry import disp_to_depth, pose_from_axisangle_translation, warp
 from selfcal_ros.core.losses import min_reprojection, photometric, smoothness, smoothness_weight
 from selfcal_ros.core.networks import DepthDecoder, IntrinsicNet, PoseDecoder, ResnetEncoder
@@ -209,7 +211,7 @@ class SelfCalModel(nn.Module):
         cam = self.camera()
         ckpt = {"format": CHECKPOINT_FORMAT, "config": cfg,
                 "camera": {"model": self.config.camera_model, "width": cam.width, "height": cam.height,
-                           **cam.as_dict(), **({"fov_deg": cam.fov_deg} if isinstance(cam, FisheyeCamera) else {})},
+                           **cam.as_dict(), **({"fov_deg": cam.fov_deg} if cam.fov_deg is not None else {})},
                 "state_dict": sd, "extra": extra}
         buf = io.BytesIO()
         torch.save(ckpt, buf)

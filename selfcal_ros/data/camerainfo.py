@@ -3,20 +3,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
 
 # KITTI raw 2011_09_26 rectified colour camera (P_rect_02) at its 1242x375 size: the default synthetic camera.
 KITTI_K = np.array([[721.5377, 0.0, 609.5593], [0.0, 721.5377, 172.8540], [0.0, 0.0, 1.0]])
 KITTI_SIZE = (1242, 375)
-
-
-def scale_K(K: np.ndarray, from_size: tuple[int, int], to_size: tuple[int, int]) -> np.ndarray:
-    """K (3, 3) for an image resized from (w, h) to (w', h'): rows scaled by w'/w and h'/h (monodepth2's
-    convention; not PinholeCamera.scaled's pixel-centre rule: see docs/DESIGN.md §7 for why both remain)."""
-    K = np.array(K, np.float64)
-    K[0] *= to_size[0] / from_size[0]
-    K[1] *= to_size[1] / from_size[1]
-    return K
 
 
 def make_K(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:

@@ -11,7 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
 from selfcal_ros.errors import UserError
 
 

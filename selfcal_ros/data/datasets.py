@@ -7,7 +7,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from selfcal_ros.core.camera import PARAM_NAMES, PinholeCamera
+from selfcal_ros.core.cameras.models import PARAM_NAMES
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
 from selfcal_ros.data.clips import Clip
 
 # frames (T, 3, H, W) in [0, 1], a seeded Generator -> augmented frames (e.g. selfcal_ros.train.augment.Augment)
@@ -66,7 +67,7 @@ class TripletDataset(Dataset):
         cams = [c.camera.scaled(self.width, self.height) for c in self.clips if c.camera is not None]
         if not cams:
             return None
-        if not isinstance(cams[0], PinholeCamera):     # a fisheye (FisheyeCamera): every native parameter
+        if cams[0].model_name != "pinhole":     # a fisheye (FisheyeCamera): every native parameter
             first = cams[0]
             med = {k: float(np.median([c.as_dict()[k] for c in cams])) for k in first.as_dict()}
             return type(first).from_dict(first.model, self.width, self.height, med, first.fov_deg)

@@ -19,7 +19,7 @@ from typing import Iterator
 import cv2
 import numpy as np
 
-from selfcal_ros.data.camerainfo import scale_K
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
 from selfcal_ros.errors import UserError
 
 SPLITS_DIR = Path(__file__).resolve().parents[1] / "assets" / "splits"
@@ -284,7 +284,7 @@ def load_drive(drive_dir: str | Path, camera: int = 2, raw: bool = False) -> Kit
     first = load_image(paths[0], camera in (2, 3))
     h, w = first.shape[:2]
     if size is not None and size != (w, h):
-        K = scale_K(K, size, (w, h))           # images resized after rectification: K follows them
+        K = PinholeCamera.from_K(K, *size).scaled(w, h).K   # images resized after rectification: K follows them
     stamps = _times_for(cam_dir / "timestamps.txt", read_timestamps, len(paths), "timestamps")
     if stamps is None:
         stamps = _date_epoch_ns(drive) + np.arange(len(paths), dtype=np.int64) * FRAME_PERIOD_NS

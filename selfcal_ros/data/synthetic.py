@@ -3,7 +3,7 @@
 `generate()` renders a textured street (data/scene.py) along a trajectory (data/motion.py). Same arguments, same
 bytes. `write_bag` / `write_kitti` store a sequence as a ROS 2 bag (DESIGN.md §3 topics) or in the KITTI raw layout.
 
-Camera models: pinhole (default), or a fisheye `ucm` | `eucm` | `ds` (core/fisheye.py) rendered through the model's
+Camera models: pinhole (default), or a fisheye `ucm` | `eucm` | `ds` (core/cameras/fisheye_models.py) rendered through the model's
 own unprojection. For a fisheye: depth is the RANGE (metres along the unit ray, what FisheyeModel.unproject pairs
 with; the sky / backdrop, textured as if at infinity, reads scene.SKY_RANGE_M = 1000 m), `valid` marks the lens'
 image circle (pixels outside it are black with depth 0), K / K_nominal hold the
@@ -23,7 +23,7 @@ from typing import Any, Iterator
 import cv2
 import numpy as np
 
-from selfcal_ros.data.camerainfo import KITTI_K, KITTI_SIZE, camera_info_dict, make_K, perturb_K, scale_K
+from selfcal_ros.data.camerainfo import KITTI_K, KITTI_SIZE, camera_info_dict, make_K, perturb_K
 from selfcal_ros.data.motion import MOTIONS, make_trajectory
 from selfcal_ros.data.texture import TextureAtlas
 from selfcal_ros.data.scene import BACKDROP_M, StreetLayout, StreetRenderer, build_layout, make_atlas, make_movers
@@ -97,8 +97,15 @@ def _pinhole_info(K: np.ndarray, width: int, height: int, frame_id: str, distort
 
 
 def default_K(width: int, height: int) -> np.ndarray:
-    """KITTI P_rect_02 scaled from 1242x375 to (width, height)."""
-    return scale_K(KITTI_K, KITTI_SIZE, (width, height))
+    """The synthetic camera at (width, height): KITTI P_rect_02's rows times width / 1242 and height / 375.
+
+    A definition, not a resize: frames are rendered at (width, height) with this K, so no image is rescaled and
+    no scaling rule applies (images that are resized go through `Camera.scaled`, the pixel-centre rule). It keeps
+    the tests' synthetic truth where it has always been; docs/DESIGN.md §7 says why."""
+    K = np.array(KITTI_K, np.float64)
+    K[0] *= width / KITTI_SIZE[0]
+    K[1] *= height / KITTI_SIZE[1]
+    return K
 
 
 def _equidistant_info(camera: Any, frame_id: str) -> dict:
@@ -118,7 +125,7 @@ def fisheye_cameras(camera_model: str, width: int, height: int, fx: float | None
                     fov_deg: float, nominal_error: float, seed: int) -> tuple[Any, Any]:
     """(truth, nominal) FisheyeCamera: defaults from FisheyeCamera.default (fov_deg across the width), overrides by
     name; the nominal has fx, fy, cx, cy off by nominal_error exactly like the pinhole's (shape parameters exact)."""
-    from selfcal_ros.core.fisheye_camera import FisheyeCamera
+    from selfcal_ros.core.cameras.fisheye import FisheyeCamera
 
     given = {"fx": fx, "fy": fy, "cx": cx, "cy": cy, "alpha": alpha, "beta": beta, "xi": xi}
     cam = FisheyeCamera.default(camera_model, width, height, fov_deg,

@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 import torch
 
-from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
 from selfcal_ros.evaluate.metrics import depth_errors
 
 

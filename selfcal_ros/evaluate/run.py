@@ -8,7 +8,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
 from selfcal_ros.data.clips import Clip
 from selfcal_ros.data.datasets import EvalFrames
 from selfcal_ros.evaluate.metrics import DepthMetricAccumulator, intrinsics_error

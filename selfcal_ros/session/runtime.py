@@ -195,7 +195,7 @@ class CalibrationSession:
         """The LensDistortion of `info` (default: the nominal's), None for none or a fisheye camera_model.
         UserError (one line) for a lens the configured estimator cannot hold."""
         from selfcal_ros.core.calibrator import check_distortion
-        from selfcal_ros.core.distortion import LensDistortion
+        from selfcal_ros.core.cameras.distorted import LensDistortion
 
         info = self.nominal_info if info is None else info
         if not info or self.params["camera_model"] != "pinhole":
@@ -357,7 +357,7 @@ class CalibrationSession:
     # -- output ----------------------------------------------------------------------------------------------
     def distortion(self, cam=None) -> tuple[list[float], str]:
         """The D published with `cam`: its own lens when refined (refine_distortion), else the nominal's."""
-        lens = getattr(cam, "lens", None)
+        lens = cam.lens if cam is not None else None
         if lens is not None:
             return list(lens.coeffs), lens.model
         info = self.nominal_info or {}
@@ -368,10 +368,10 @@ class CalibrationSession:
         cal = self.calibrator
         if cal is not None and cal.image_size is not None and (cam.width, cam.height) != cal.image_size:
             cam = cam.scaled(*cal.image_size)
-        if hasattr(cam, "camera_info_and_residual"):   # a fisheye: equidistant K, D fitted over its field of view
-            info, self.fit_rms_px = cam.camera_info_and_residual(self.frame_id)
-        else:
-            info = cam.to_camera_info(*self.distortion(cam))
+        # A fisheye publishes equidistant K, D fitted over its field of view (rms); a pinhole its K with the D.
+        info, rms = cam.camera_info_and_residual(self.frame_id, *self.distortion(cam))
+        if rms is not None:
+            self.fit_rms_px = rms
         with self.lock:
             self.published = cam
         self.emit(info, stamp if stamp is not None else self.last_stamp, self.frame_id)

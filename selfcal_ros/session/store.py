@@ -58,7 +58,7 @@ class CalibrationStore:
     def resume(self) -> Resumed | str | None:
         """The persisted calibration; a warning (str) when the file is unusable (a corrupt one is set aside as
         <file>.corrupt); None without a file."""
-        from selfcal_ros.core.camera import read_camera_info_yaml
+        from selfcal_ros.core.cameras.calib_file import read_camera_info_yaml
         from selfcal_ros.core.cameras.registry import camera_from_yaml
 
         if not self.path.is_file():
@@ -76,7 +76,7 @@ class CalibrationStore:
                 kept = f"could not set it aside ({oe.strerror})"
             return f"calibration file unusable ({e}); starting from the nominal K, {kept}"
         if self.camera_model == "pinhole" and self.refine_distortion:   # the saved D is what was learned
-            from selfcal_ros.core.distortion import NO_LENS, DistortedPinhole, LensDistortion
+            from selfcal_ros.core.cameras.distorted import NO_LENS, DistortedPinhole, LensDistortion
 
             try:
                 cam = DistortedPinhole.of(cam, LensDistortion.from_camera_info(info) or NO_LENS)
@@ -88,10 +88,7 @@ class CalibrationStore:
         """Atomic write (temp file, fsync, rename): a crash or power cut leaves the old or the new file ->
         None, or why it failed. A fisheye camera writes its equidistant K, D plus the native block."""
         try:
-            if hasattr(cam, "camera_info_and_residual"):
-                cam.save_yaml(self.path, self.camera_name)
-            else:
-                cam.save_yaml(self.path, self.camera_name, d, model)
+            cam.save_yaml(self.path, self.camera_name, d, model)
         except (OSError, UserError) as e:
             return f"cannot save calibration to {self.path}: {getattr(e, 'strerror', None) or e}"
         return None

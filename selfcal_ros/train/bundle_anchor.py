@@ -18,7 +18,7 @@ import cv2
 import torch
 
 from selfcal_ros.core.calib.window_estimator import NoEvidence, WindowEstimator
-from selfcal_ros.core.camera import PARAM_NAMES
+from selfcal_ros.core.cameras.models import PARAM_NAMES
 from selfcal_ros.core.keyframes import Keyframe
 from selfcal_ros.data.datasets import TripletDataset, to_tensor
 

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import cv2
 
-from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
 from selfcal_ros.data.clips import FileClip
 from selfcal_ros.data.kitti import camera_intrinsics, load_split, read_calib
 from selfcal_ros.errors import UserError
@@ -24,11 +24,14 @@ def _camera(root: Path, folder: str, camera: int, sample: Path) -> PinholeCamera
     calib = Path(root) / folder.split("/")[0] / "calib_cam_to_cam.txt"
     if not calib.is_file():
         raise UserError(f"KITTI calibration not found: {calib}")
-    K, _ = camera_intrinsics(read_calib(calib), camera, str(calib))
+    K, size = camera_intrinsics(read_calib(calib), camera, str(calib))
     img = cv2.imread(str(sample), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise UserError(f"cannot read image {sample}")
-    return PinholeCamera.from_K(K, img.shape[1], img.shape[0])
+    h, w = img.shape[:2]
+    if size is None or size == (w, h):
+        return PinholeCamera.from_K(K, w, h)
+    return PinholeCamera.from_K(K, *size).scaled(w, h)     # images resized after rectification: K follows them
 
 
 def kitti_clips(root: str | Path, split: str | Path, part: str = "train", depth_source=None,

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import torch
 
-from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
 
 
 class TrainLog:

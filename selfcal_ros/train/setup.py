@@ -7,7 +7,8 @@ import shlex
 import sys
 from pathlib import Path
 
-from selfcal_ros.core.camera import PARAM_NAMES, PinholeCamera
+from selfcal_ros.core.cameras.models import PARAM_NAMES
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
 from selfcal_ros.core.model import ModelConfig, SelfCalModel
 from selfcal_ros.data.datasets import TripletDataset
 from selfcal_ros.errors import UserError
@@ -93,7 +94,7 @@ def _check_one_camera(clips: list, width: int, height: int, tol: float = 0.02) -
     """Mixed sources share the one K of the IntrinsicNet: their claimed cameras, at the network size, must agree
     within `tol` of the focal (in every parameter, as a fraction of fx)."""
     cams = [c.camera.scaled(width, height) for c in clips if c.camera is not None]
-    if not cams or not isinstance(cams[0], PinholeCamera):
+    if not cams or cams[0].model_name != "pinhole":
         return
     ref = cams[0]
     for c, cam in zip(clips, cams):

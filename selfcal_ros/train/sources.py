@@ -6,7 +6,7 @@ from typing import Iterable
 
 import numpy as np
 
-from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
 from selfcal_ros.data.clips import ArrayClip, Clip, all_centers, gap_free_centers, resize_rgb
 from selfcal_ros.errors import UserError
 
@@ -29,7 +29,7 @@ def synthetic_clips(motions: Iterable[str], seeds: Iterable[int], frames: int, w
                     nominal_error: float = 0.0, pitch_roll: float = 0.3, camera_model: str = "pinhole") -> list[Clip]:
     """One generated sequence per (motion, seed), rendered straight at (width, height) with exact depth.
 
-    camera_model ucm | eucm | ds renders a fisheye (core/fisheye.py): its clips carry FisheyeCamera nominal and
+    camera_model ucm | eucm | ds renders a fisheye (core/cameras/fisheye_models.py): its clips carry FisheyeCamera nominal and
     truth, and the depth is the range along the ray."""
     from selfcal_ros.data.synthetic import generate
 

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import torch
 
-from selfcal_ros.core.fisheye_camera import lens_mask_from_max
+from selfcal_ros.core.cameras.fisheye import lens_mask_from_max
 
 
 def to_net_tensor(image: np.ndarray, width: int, height: int) -> tuple[torch.Tensor, np.ndarray]:

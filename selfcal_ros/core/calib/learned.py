@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as F
 
 from selfcal_ros.core.calib.tracks import FrameTracks, WindowTracker
-from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
 
 
 @dataclass(frozen=True)

@@ -21,7 +21,8 @@ from selfcal_ros.core.calib.learned import (LearnedEstimate, bundle_rotations, c
 from selfcal_ros.core.calib.nets import TripletNets
 from selfcal_ros.core.calib.types import Camera, fmt_camera
 from selfcal_ros.core.calib.window_estimator import WindowEstimator
-from selfcal_ros.core.camera import PARAM_NAMES, PinholeCamera
+from selfcal_ros.core.cameras.models import PARAM_NAMES
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
 from selfcal_ros.core.gate import GateDecision, HoldReason
 from selfcal_ros.core.keyframes import Triplet
 

@@ -17,7 +17,7 @@ import torch
 from selfcal_ros.core.calib.config import CalibratorConfig
 from selfcal_ros.core.calib.types import Camera, DepthFn
 from selfcal_ros.core.calib.view_loss import identity_loss, photometric_loss
-from selfcal_ros.core.camera import CameraModel, PARAM_NAMES
+from selfcal_ros.core.cameras.models import CameraModel, PARAM_NAMES
 from selfcal_ros.core.cameras.registry import camera_from_values
 from selfcal_ros.core.geometry import matrix_to_axis_angle, pose_from_axisangle_translation
 from selfcal_ros.core.keyframes import Triplet

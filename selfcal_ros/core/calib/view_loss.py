@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import torch
 
-from selfcal_ros.core.camera import CameraModel
+from selfcal_ros.core.cameras.models import CameraModel
 from selfcal_ros.core.geometry import pixel_grid, warp
 from selfcal_ros.core.losses import min_reprojection, photometric
 

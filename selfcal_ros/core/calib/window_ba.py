@@ -28,8 +28,8 @@ from gtsam.symbol_shorthand import K as KEY_K, L, X
 
 from selfcal_ros.core.calib.quiet import silenced
 from selfcal_ros.core.calib.tracks import FrameTracks, WindowTracker
-from selfcal_ros.core.camera import PinholeCamera
-from selfcal_ros.core.distortion import LENS_PARAMS, LensDistortion
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
+from selfcal_ros.core.cameras.distorted import LENS_PARAMS, LensDistortion
 
 DepthAt = Callable[[int, np.ndarray], np.ndarray]   # (keyframe, (N, 2) tracking pixels) -> (N,) depth, NaN unknown
 PARAMS = ("fx", "fy", "cx", "cy")

@@ -21,8 +21,8 @@ import torch
 
 from selfcal_ros.core.calib.tracks import TrackerConfig, WindowTracker
 from selfcal_ros.core.calib.window_ba import PARAMS, CalKind, WindowBundle, WindowConfig, WindowResult
-from selfcal_ros.core.camera import PinholeCamera
-from selfcal_ros.core.distortion import LENS_PARAMS, NO_LENS, DistortedPinhole, LensDistortion, rim_radius
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
+from selfcal_ros.core.cameras.distorted import LENS_PARAMS, NO_LENS, DistortedPinhole, LensDistortion, rim_radius
 from selfcal_ros.core.keyframes import Keyframe
 
 DepthBatch = Callable[[torch.Tensor], torch.Tensor]   # (B, 3, h, w) [0, 1] -> (B, 1, h, w) z-depth
@@ -110,8 +110,7 @@ class WindowEstimator:
 
     def _kind(self, start: PinholeCamera) -> CalKind:
         """The calibration variable a solve from `start` uses: its lens when refined, else the held one."""
-        lens = (start.lens if isinstance(start, DistortedPinhole) else self.distortion or NO_LENS) \
-            if self.refine_distortion else self.distortion
+        lens = (start.lens or self.distortion or NO_LENS) if self.refine_distortion else self.distortion
         r_max = 1.05 * rim_radius(start.pinhole, lens) if lens is not None else 1.0
         return CalKind(lens, self.refine_distortion, r_max)
 
@@ -283,5 +282,5 @@ class WindowEstimator:
         w, h = self.bundle.camera.width, self.bundle.camera.height
         held = {f.kf for f in self.tracker.frames if self.is_held(f.kf)}
         train = {f.kf for f in self.tracker.frames} - held
-        lens = camera.lens if isinstance(camera, DistortedPinhole) else None
+        lens = camera.lens
         return self.bundle.held_out_cost(self.tracker, camera.pinhole.scaled(w, h), held, train, lens)

@@ -1,12 +1,13 @@
 """`Camera`: the one interface every camera of the project has, whatever its model.
 
 A Camera is the intrinsics of one image size: named parameters (fx, fy, cx, cy first, then a model's shape or a
-lens' k1, k2), their torch `CameraModel` (project / unproject for batches, core/camera.py and core/fisheye.py),
-and what callers need without knowing the model: numpy and torch projection of points, the rays of pixels as the
-model's depth pairs with them (z-depth for a pinhole, range along the ray for a fisheye), the normalised image
-plane that PnP and the essential matrix work on, the projection's Jacobian in the parameters, rescaling, and the
-CameraInfo conversion. Subclasses: PinholeCamera (core/camera.py; DistortedPinhole, core/distortion.py, adds a
-lens) and FisheyeCamera (core/fisheye_camera.py: ucm, eucm, ds). The registry by name: core/cameras/registry.py.
+lens' k1, k2), their torch `CameraModel` (project / unproject for batches, cameras/models.py and
+cameras/fisheye_models.py), and what callers need without knowing the model: numpy and torch projection of points,
+the rays of pixels as the model's depth pairs with them (z-depth for a pinhole, range along the ray for a fisheye),
+the normalised image plane that PnP and the essential matrix work on, the projection's Jacobian in the parameters,
+rescaling, the lens it carries, and the CameraInfo / calibration-file conversion. Subclasses: PinholeCamera
+(cameras/pinhole.py; DistortedPinhole, cameras/distorted.py, adds a lens) and FisheyeCamera (cameras/fisheye.py:
+ucm, eucm, ds). The registry by name: cameras/registry.py.
 """
 from __future__ import annotations
 
@@ -18,7 +19,10 @@ import numpy as np
 import torch
 
 if TYPE_CHECKING:
-    from selfcal_ros.core.camera import CameraModel
+    from pathlib import Path
+
+    from selfcal_ros.core.cameras.distorted import LensDistortion
+    from selfcal_ros.core.cameras.models import CameraModel
 
 # The normalised plane (z = 1) is used only within this angle of the optical axis: beyond it the plane stretches a
 # pixel of error into a large one (tan 80 deg = 5.7), and rays beyond 90 deg have no z = 1 point.
@@ -26,10 +30,12 @@ MAX_PLANE_ANGLE_DEG = 60.0
 
 
 class Camera(ABC):
-    """Intrinsics at (width, height); pixel centres at integer coordinates (core/camera.py's convention)."""
+    """Intrinsics at (width, height); pixel centres at integer coordinates (cameras/models.py's convention)."""
 
     width: int
     height: int
+    fov_deg: float | None = None      # a fisheye's field of view (full angle, degrees); None for a pinhole
+    fit_rms_px: float | None = None   # RMS px of the fit that made this camera from a wire format (a fisheye's)
 
     @property
     @abstractmethod
@@ -56,6 +62,24 @@ class Camera(ABC):
     @abstractmethod
     def to_camera_info(self, frame_id: str = "") -> dict:
         """CameraInfo plain data (sensor_msgs field names)."""
+
+    @abstractmethod
+    def camera_info_and_residual(self, frame_id: str = "", d: list[float] | None = None,
+                                 distortion_model: str = "plumb_bob") -> tuple[dict, float | None]:
+        """What the node publishes for this camera: (CameraInfo plain data, the RMS px of the wire format's fit to
+        the model, or None where the wire format is exact). d, distortion_model: a pinhole's held lens; a camera
+        that carries its own D (DistortedPinhole) or fits one (a fisheye's equidistant) ignores them."""
+
+    @abstractmethod
+    def save_yaml(self, path: str | Path, camera_name: str = "camera", d: list[float] | None = None,
+                  distortion_model: str = "plumb_bob") -> float | None:
+        """Write the calibration file (ROS camera_info YAML), atomically; d as in camera_info_and_residual.
+        -> the RMS px of the wire format's fit, or None."""
+
+    @property
+    def lens(self) -> LensDistortion | None:
+        """The pinhole lens distortion this camera carries as parameters (DistortedPinhole); None otherwise."""
+        return None
 
     @property
     def param_names(self) -> tuple[str, ...]:

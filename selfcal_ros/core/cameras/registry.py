@@ -9,10 +9,12 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from selfcal_ros.core.camera import PARAM_NAMES, PinholeCamera, read_camera_info_yaml
+from selfcal_ros.core.cameras.calib_file import read_camera_info_yaml
+from selfcal_ros.core.cameras.models import PARAM_NAMES
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
 from selfcal_ros.core.cameras.base import Camera
-from selfcal_ros.core.fisheye import FISHEYE_MODELS
-from selfcal_ros.core.fisheye_camera import DEFAULT_FOV_DEG, EQUIDISTANT, FisheyeCamera
+from selfcal_ros.core.cameras.fisheye_models import FISHEYE_MODELS
+from selfcal_ros.core.cameras.fisheye import DEFAULT_FOV_DEG, EQUIDISTANT, FisheyeCamera
 from selfcal_ros.errors import UserError
 
 CAMERA_TYPES: dict[str, type[Camera]] = {"pinhole": PinholeCamera, **{m: FisheyeCamera for m in FISHEYE_MODELS}}

@@ -3,7 +3,7 @@
 value = sigmoid(p) * scale + offset; pinhole scales are fx, fy <- H + W, cx <- W, cy <- H (offset 0), so p = 0
 gives the image centre and f = (H + W) / 2. A nominal K initialises p = logit((v - offset) / scale).
 
-Fisheye models (ucm, eucm, ds; core/fisheye.py) add their shape parameters with bounds that keep the model valid
+Fisheye models (ucm, eucm, ds; core/cameras/fisheye_models.py) add their shape parameters with bounds that keep the model valid
 (UCM alpha in (0, 0.8), EUCM alpha in (0, 1) and beta in (0.01, 4.01), DS xi in (-1, 1) and alpha in (0, 1)); the
 nominal is then a FisheyeCamera (FisheyeCamera.from_camera_info converts an `equidistant` camera_info), and
 without one the shape starts at FisheyeCamera's typical lens.
@@ -16,9 +16,10 @@ from collections.abc import Iterable
 import torch
 import torch.nn as nn
 
-from selfcal_ros.core.camera import PinholeCamera, get_camera_model
-from selfcal_ros.core.fisheye import ray_angle
-from selfcal_ros.core.fisheye_camera import DEFAULT_FOV_DEG, DEFAULT_SHAPE, FisheyeCamera
+from selfcal_ros.core.cameras.models import get_camera_model
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
+from selfcal_ros.core.cameras.fisheye_models import ray_angle
+from selfcal_ros.core.cameras.fisheye import DEFAULT_FOV_DEG, DEFAULT_SHAPE, FisheyeCamera
 from selfcal_ros.errors import UserError
 
 
@@ -50,7 +51,7 @@ class IntrinsicNet(nn.Module):
             raise UserError(f"a {camera_model} IntrinsicNet needs a {camera_model} nominal camera, got "
                             f"{nominal.model_name}")
         # The lens' field of view (fisheye): where its image circle ends; not learned.
-        self.fov_deg = float(getattr(nominal, "fov_deg", DEFAULT_FOV_DEG))
+        self.fov_deg = float(nominal.fov_deg if nominal is not None and nominal.fov_deg is not None else DEFAULT_FOV_DEG)
         self._lens: torch.Tensor | None = None
         bounds = self.model.param_bounds(self.width, self.height)
         init = nominal.scaled(self.width, self.height).as_dict() if nominal is not None else None

@@ -11,7 +11,7 @@ import torch
 from selfcal_ros.core.calib.estimators import NoProposal, Proposal, RoundInput
 from selfcal_ros.core.calib.estimators.triplets import TripletEstimator
 from selfcal_ros.core.calib.types import Camera
-from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
 from selfcal_ros.core.gate import HoldReason
 from selfcal_ros.core.keyframes import Triplet
 

@@ -13,7 +13,7 @@ from selfcal_ros.core.calib.estimators import NoProposal, Proposal, RoundInput
 from selfcal_ros.core.calib.estimators.triplets import TripletEstimator
 from selfcal_ros.core.calib.nets import TripletNets
 from selfcal_ros.core.calib.types import Camera
-from selfcal_ros.core.camera import PARAM_NAMES
+from selfcal_ros.core.cameras.models import PARAM_NAMES
 from selfcal_ros.core.keyframes import Triplet
 
 

@@ -11,7 +11,7 @@ import numpy as np
 from selfcal_ros.core.calib.estimators import Proposal
 from selfcal_ros.core.calib.nets import TripletNets
 from selfcal_ros.core.calib.types import Camera
-from selfcal_ros.core.camera import PARAM_NAMES
+from selfcal_ros.core.cameras.models import PARAM_NAMES
 from selfcal_ros.core.gate import observability
 from selfcal_ros.core.keyframes import Triplet
 

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from selfcal_ros.core.camera import PinholeCamera
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
 from selfcal_ros.core.cameras.base import Camera
 from selfcal_ros.errors import UserError
 
@@ -177,7 +177,7 @@ class DistortedPinhole(PinholeCamera):
     def shape_distance_px(self, other: PinholeCamera) -> float:
         """Largest pixel distance, over the image's corners and edge midpoints, between where this lens and
         `other`'s (at this camera's K) put the same rays: what the change of D alone does to the image."""
-        lens_b = other.lens if isinstance(other, DistortedPinhole) else None
+        lens_b = other.lens
         if lens_b == self.lens:
             return 0.0
         rim, K = _rim(self.width, self.height), self.K

@@ -11,8 +11,8 @@ import math
 import numpy as np
 import torch
 
-from selfcal_ros.core.camera import CameraModel
-from selfcal_ros.core.fisheye import KannalaBrandtModel, ray_angle
+from selfcal_ros.core.cameras.models import CameraModel
+from selfcal_ros.core.cameras.fisheye_models import KannalaBrandtModel, ray_angle
 
 
 def grid_pixels(width: int, height: int, step: float) -> torch.Tensor:

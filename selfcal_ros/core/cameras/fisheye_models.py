@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import torch
 
-from selfcal_ros.core.camera import CAMERA_MODELS, PARAM_NAMES, CameraModel
+from selfcal_ros.core.cameras.models import CAMERA_MODELS, CameraModel, PARAM_NAMES
 
 _EPS = 1e-9
 # Square roots in unproject clamp at _EPS, not 0: sqrt'(0) is infinite, and on the image-domain boundary (or at a

@@ -16,8 +16,8 @@ import numpy as np
 import torch
 
 from selfcal_ros.core.cameras.base import Camera
-from selfcal_ros.core.fisheye import FISHEYE_MODELS, FisheyeModel, ray_angle
-from selfcal_ros.core.fisheye_fit import fit_equidistant, fit_from_equidistant, valid_rays
+from selfcal_ros.core.cameras.fisheye_models import FISHEYE_MODELS, FisheyeModel, ray_angle
+from selfcal_ros.core.cameras.fisheye_fit import fit_equidistant, fit_from_equidistant, valid_rays
 from selfcal_ros.errors import UserError
 
 EQUIDISTANT = "equidistant"
@@ -163,10 +163,12 @@ class FisheyeCamera(Camera):
 
     def to_camera_info(self, frame_id: str = "", step: float | None = None) -> dict:
         """CameraInfo plain data, distortion_model "equidistant", K and D = (k1..k4) fitted to this model."""
-        return self.camera_info_and_residual(frame_id, step)[0]
+        return self.camera_info_and_residual(frame_id, step=step)[0]
 
-    def camera_info_and_residual(self, frame_id: str = "", step: float | None = None) -> tuple[dict, float]:
-        """(equidistant CameraInfo plain data, RMS residual px of its fit over the valid field of view)."""
+    def camera_info_and_residual(self, frame_id: str = "", d: list[float] | None = None,
+                                 distortion_model: str = "", step: float | None = None) -> tuple[dict, float]:
+        """(equidistant CameraInfo plain data, RMS residual px of its fit over the valid field of view); d and
+        distortion_model are a pinhole's and ignored here: the D is the fit's."""
         K, D, rms = self.equidistant(step)
         info = {"width": self.width, "height": self.height, "distortion_model": EQUIDISTANT,
                 "d": [float(x) for x in D], "k": [float(x) for x in K.ravel()],
@@ -196,12 +198,14 @@ class FisheyeCamera(Camera):
         return cls(model, width, height, tuple(p.tolist()), fov_deg, fit_rms_px=rms)
 
     # -- calibration YAML --------------------------------------------------------------------------------------
-    def save_yaml(self, path: str | Path, camera_name: str = "camera") -> float:
+    def save_yaml(self, path: str | Path, camera_name: str = "camera", d: list[float] | None = None,
+                  distortion_model: str = "") -> float:
         """Write a ROS camera_info YAML (equidistant K, D: what camera_info_manager / image_proc read) with the
-        native parameters in an extra `selfcal_fisheye` block (ignored by ROS tools); atomic. -> fit RMS px."""
+        native parameters in an extra `selfcal_fisheye` block (ignored by ROS tools); atomic. -> fit RMS px.
+        d, distortion_model: ignored (a pinhole's)."""
         import yaml
 
-        from selfcal_ros.core.camera import atomic_write_text
+        from selfcal_ros.core.files import atomic_write_text
 
         info, rms = self.camera_info_and_residual()
         doc = {"image_width": self.width, "image_height": self.height, "camera_name": camera_name,
@@ -221,7 +225,7 @@ class FisheyeCamera(Camera):
         `model` to the file's equidistant K, D (UserError for other distortion models or corrupt files)."""
         import yaml
 
-        from selfcal_ros.core.camera import read_camera_info_yaml
+        from selfcal_ros.core.cameras.calib_file import read_camera_info_yaml
 
         info = read_camera_info_yaml(path)                  # validates the standard part
         block = (yaml.safe_load(Path(path).read_text()) or {}).get(YAML_KEY)
