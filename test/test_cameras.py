@@ -30,7 +30,7 @@ def _points(cam: Camera, n: int = 50) -> tuple[np.ndarray, np.ndarray]:
     return pix, rng.uniform(2.0, 30.0, n)
 
 
-@pytest.mark.parametrize("cam", cameras(), ids=lambda c: c.model_name + ("+lens" if hasattr(c, "lens") else ""))
+@pytest.mark.parametrize("cam", cameras(), ids=lambda c: c.model_name + ("+lens" if c.lens is not None else ""))
 def test_lift_then_project_returns_the_pixels(cam):
     assert isinstance(cam, Base)
     pix, depth = _points(cam)
@@ -48,7 +48,7 @@ def test_lift_then_project_returns_the_pixels(cam):
     np.testing.assert_allclose(d[okq], u[okq], atol=1e-9)
 
 
-@pytest.mark.parametrize("cam", [c for c in cameras() if not hasattr(c, "lens")], ids=lambda c: c.model_name)
+@pytest.mark.parametrize("cam", [c for c in cameras() if c.lens is None], ids=lambda c: c.model_name)
 def test_torch_and_numpy_agree_and_the_jacobian_is_the_derivative(cam):
     pix, depth = _points(cam, 20)
     X, _ = cam.lift(pix, depth)
@@ -75,7 +75,7 @@ def test_a_lens_projects_like_opencv():
     assert np.abs(cam.jacobian(X)[:, :, 4]).max() > 1.0  # k1 moves the pixels
 
 
-@pytest.mark.parametrize("cam", cameras(), ids=lambda c: c.model_name + ("+lens" if hasattr(c, "lens") else ""))
+@pytest.mark.parametrize("cam", cameras(), ids=lambda c: c.model_name + ("+lens" if c.lens is not None else ""))
 def test_scaling_follows_the_pixel_centre_rule(cam):
     pix, depth = _points(cam, 10)
     X, _ = cam.lift(pix, depth)
@@ -89,7 +89,15 @@ def test_the_registry_builds_every_model_by_name_and_from_camera_info():
     with pytest.raises(UserError, match="unknown camera model"):
         camera_type("kb9")
     for cam in cameras():
-        if hasattr(cam, "lens"):
+        # What callers read instead of asking for a class: the lens, the field of view, the wire format's fit.
+        info, rms = cam.camera_info_and_residual("cam0", [0.0] * 5, "plumb_bob")
+        assert info["frame_id"] == "cam0"
+        if cam.model_name == "pinhole":
+            assert cam.fov_deg is None and rms is None and info["distortion_model"] == "plumb_bob"
+        else:
+            assert cam.lens is None and cam.fov_deg > 0 and rms >= 0 and info["distortion_model"] == "equidistant"
+        if cam.lens is not None:       # a DistortedPinhole publishes its own D, whatever D it is given
+            assert info["d"] == list(cam.lens.coeffs) and info["distortion_model"] == cam.lens.model
             continue
         again = camera_from_values(cam.model_name, cam.width, cam.height, cam.as_dict())
         assert again == cam and again.param_names == cam.param_names
