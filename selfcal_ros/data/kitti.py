@@ -101,6 +101,14 @@ def camera_intrinsics(calib: dict[str, np.ndarray], camera: int,
     return projection_K(calib, f"P_rect_0{camera}", camera, source), _size(calib, f"S_rect_0{camera}")
 
 
+def camera_at_image_size(K: np.ndarray, size: tuple[int, int] | None, width: int, height: int) -> PinholeCamera:
+    """The camera of images (width, height) whose calibration K is for `size` (S_rect_0N; None: the same size):
+    images resized after rectification carry K rescaled with them (Camera.scaled, the pixel-centre rule)."""
+    if size is None or size == (width, height):
+        return PinholeCamera.from_K(K, width, height)
+    return PinholeCamera.from_K(K, *size).scaled(width, height)
+
+
 def projection_K(calib: dict[str, np.ndarray], key: str, camera: int, source: str) -> np.ndarray:
     """K (3, 3): the left 3x3 of the 3x4 projection `key` of a parsed calib file, checked."""
     P = calib.get(key)
@@ -283,8 +291,7 @@ def load_drive(drive_dir: str | Path, camera: int = 2, raw: bool = False) -> Kit
         K, size = camera_intrinsics(read_calib(calib_path), camera, str(calib_path))
     first = load_image(paths[0], camera in (2, 3))
     h, w = first.shape[:2]
-    if size is not None and size != (w, h):
-        K = PinholeCamera.from_K(K, *size).scaled(w, h).K   # images resized after rectification: K follows them
+    K = camera_at_image_size(K, size, w, h).K
     stamps = _times_for(cam_dir / "timestamps.txt", read_timestamps, len(paths), "timestamps")
     if stamps is None:
         stamps = _date_epoch_ns(drive) + np.arange(len(paths), dtype=np.int64) * FRAME_PERIOD_NS

@@ -355,11 +355,9 @@ class CalibrationSession:
             self.log("debug", f"round {est.round}: {est.reason}")
 
     # -- output ----------------------------------------------------------------------------------------------
-    def distortion(self, cam=None) -> tuple[list[float], str]:
-        """The D published with `cam`: its own lens when refined (refine_distortion), else the nominal's."""
-        lens = cam.lens if cam is not None else None
-        if lens is not None:
-            return list(lens.coeffs), lens.model
+    def held_distortion(self) -> tuple[list[float], str]:
+        """The nominal's D and model: what a pinhole is published and saved with (a camera that carries its own
+        lens, refine_distortion's DistortedPinhole, uses that instead: Camera.camera_info_and_residual)."""
         info = self.nominal_info or {}
         return list(info.get("d") or [0.0] * 5), str(info.get("distortion_model") or "plumb_bob")
 
@@ -369,7 +367,7 @@ class CalibrationSession:
         if cal is not None and cal.image_size is not None and (cam.width, cam.height) != cal.image_size:
             cam = cam.scaled(*cal.image_size)
         # A fisheye publishes equidistant K, D fitted over its field of view (rms); a pinhole its K with the D.
-        info, rms = cam.camera_info_and_residual(self.frame_id, *self.distortion(cam))
+        info, rms = cam.camera_info_and_residual(self.frame_id, *self.held_distortion())
         if rms is not None:
             self.fit_rms_px = rms
         with self.lock:
@@ -378,7 +376,7 @@ class CalibrationSession:
 
     def persist(self, cam) -> bool:
         """Atomic write (CalibrationStore.save): a crash or power cut leaves the old or the new file."""
-        error = self._store().save(cam, *self.distortion(cam))
+        error = self._store().save(cam, *self.held_distortion())
         if error:
             self.save_errors += 1
             self.save_error = error

@@ -8,7 +8,7 @@ import cv2
 
 from selfcal_ros.core.cameras.pinhole import PinholeCamera
 from selfcal_ros.data.clips import FileClip
-from selfcal_ros.data.kitti import camera_intrinsics, load_split, read_calib
+from selfcal_ros.data.kitti import camera_at_image_size, camera_intrinsics, load_split, read_calib
 from selfcal_ros.errors import UserError
 
 _EXTS = (".png", ".jpg")  # eigen_zhou users often convert to jpg, as Monodepth2 suggests
@@ -28,10 +28,7 @@ def _camera(root: Path, folder: str, camera: int, sample: Path) -> PinholeCamera
     img = cv2.imread(str(sample), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise UserError(f"cannot read image {sample}")
-    h, w = img.shape[:2]
-    if size is None or size == (w, h):
-        return PinholeCamera.from_K(K, w, h)
-    return PinholeCamera.from_K(K, *size).scaled(w, h)     # images resized after rectification: K follows them
+    return camera_at_image_size(K, size, img.shape[1], img.shape[0])
 
 
 def kitti_clips(root: str | Path, split: str | Path, part: str = "train", depth_source=None,
