@@ -14,7 +14,7 @@ import argparse
 import cv2
 import numpy as np
 
-from selfcal_ros.core.calib.tracks import _LK, normalise_grey
+from selfcal_ros.core.calib.tracks import TrackerConfig, lk_params, normalise_grey
 from selfcal_ros.core.cameras.distorted import LensDistortion
 from selfcal_ros.data.synthetic import generate
 
@@ -34,7 +34,7 @@ def main() -> int:
     for i in range(a.pairs):
         g0, g1 = (normalise_grey(cv2.cvtColor(seq.images[j], cv2.COLOR_RGB2GRAY)) for j in (i, i + 1))
         p = np.round(cv2.goodFeaturesToTrack(g0, 600, 0.005, 12, blockSize=7).reshape(-1, 2)).astype(np.float32)
-        q, st, _ = cv2.calcOpticalFlowPyrLK(g0, g1, p.reshape(-1, 1, 2), None, **_LK)
+        q, st, _ = cv2.calcOpticalFlowPyrLK(g0, g1, p.reshape(-1, 1, 2), None, **lk_params(TrackerConfig(), a.W))
         d = seq.depth[i][p[:, 1].astype(int), p[:, 0].astype(int)]
         und = p if lens is None else lens.undistort(p, K)
         X = np.linalg.inv(seq.poses[i + 1]) @ seq.poses[i] @ np.r_[(Ki @ np.c_[und, np.ones(len(p))].T) * d,

@@ -48,6 +48,9 @@ def main() -> int:
                     help="synthetic frames through the same +-YAW deg turn as --kitti-rotated")
     ap.add_argument("--no-crop", action="store_true", help="with --kitti-rotated: keep the black border")
     ap.add_argument("--lens", default=None, metavar="K1,K2", help="synthetic frames through a plumb_bob lens")
+    ap.add_argument("--movers", type=int, default=0, help="synthetic: independently moving vehicles")
+    ap.add_argument("--noise", type=float, default=0.0, help="synthetic: sensor noise, grey levels")
+    ap.add_argument("--exposure", type=float, default=0.0, help="synthetic: exposure changes, relative")
     ap.add_argument("--refine", type=float, default=None, metavar="SCALE",
                     help="with --lens: refine k1, k2 from SCALE x the true ones (else D is held at the truth)")
     a = ap.parse_args()
@@ -64,7 +67,8 @@ def main() -> int:
         H, W = images[0].shape[:2]
         truth = PinholeCamera(W, H, 721.5377, 721.5377, 609.5593, 172.8540)
     else:
-        seq = generate(a.motion, a.N, a.seed, a.W, a.H, distortion=lens)
+        seq = generate(a.motion, a.N, a.seed, a.W, a.H, distortion=lens, movers=a.movers, noise=a.noise,
+                       exposure=a.exposure)
         images, K, W, H = seq.images, seq.K, a.W, a.H
         if a.rotate is not None:
             from bench_kitti_rotated import rotate_frames

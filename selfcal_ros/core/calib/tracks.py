@@ -20,7 +20,7 @@ from typing import Callable
 import cv2
 import numpy as np
 
-_LK = dict(winSize=(21, 21), maxLevel=3, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
+_LK = dict(maxLevel=3, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
 
 
 def normalise_grey(grey: np.ndarray, mean: float = 128.0, std: float = 48.0) -> np.ndarray:
@@ -54,9 +54,23 @@ class TrackerConfig:
     # chained LK drifts a little per pair and the drift adds up along a track (measured on synthetic turns,
     # 640x192: median 0.5 px off the true projection after one pair, 1.5 px after 4, 2.8 px after 8). 0 = no limit.
     max_track_age: int = 8
+    # LK's window side at a `lk_reference_width`-pixel-wide image, scaled to the tracking width (odd, >= 9), so that
+    # it covers the same angle of the scene at any resolution. Why: a window that covers more of the scene more
+    # often straddles a depth edge or a steeply foreshortened road, and LK then slides. Measured against the
+    # renderer's true correspondences (synthetic turns, 640x192, seed 0, smooth-depth corners): a 21 px window
+    # drifted 0.51 px in one pair and 3.1 px over 8; an 11 px one 0.23 and 0.97 px. At 1242x375 (corner, movers,
+    # noise) the two sizes tracked alike (0.09-0.10 px a pair).
+    lk_window_px: int = 21
+    lk_reference_width: int = 1242
     # Each image is brought to one mean and contrast before tracking: LK assumes constant brightness, and real
     # cameras change exposure from frame to frame (a global gain is removed exactly).
     normalise: bool = True
+
+
+def lk_params(config: TrackerConfig, width: int) -> dict:
+    """cv2.calcOpticalFlowPyrLK keyword arguments for images `width` pixels wide (see TrackerConfig.lk_window_px)."""
+    side = max(9, int(round(config.lk_window_px * width / config.lk_reference_width)) | 1)
+    return dict(_LK, winSize=(side, side))
 
 
 @dataclass
@@ -120,12 +134,13 @@ class WindowTracker:
     def _follow(self, prev: FrameTracks, grey: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """LK + forward-backward + epipolar RANSAC from the previous keyframe -> surviving (ids, pts)."""
         cfg = self.config
+        h, w = grey.shape
+        lk = lk_params(cfg, w)
         p0 = prev.pts.reshape(-1, 1, 2)
-        p1, st1, _ = cv2.calcOpticalFlowPyrLK(self._prev_grey, grey, p0, None, **_LK)
+        p1, st1, _ = cv2.calcOpticalFlowPyrLK(self._prev_grey, grey, p0, None, **lk)
         if p1 is None:
             return np.zeros(0, np.int64), np.zeros((0, 2), np.float32)
-        pb, st2, _ = cv2.calcOpticalFlowPyrLK(grey, self._prev_grey, p1, None, **_LK)
-        h, w = grey.shape
+        pb, st2, _ = cv2.calcOpticalFlowPyrLK(grey, self._prev_grey, p1, None, **lk)
         p1 = p1.reshape(-1, 2)
         fb = np.linalg.norm(pb.reshape(-1, 2) - prev.pts, axis=1)
         ok = ((st1.reshape(-1) == 1) & (st2.reshape(-1) == 1) & (fb < cfg.fb_px)
