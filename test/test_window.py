@@ -267,14 +267,16 @@ def test_replay_corner_at_kitti_size_recalibrates_the_focal_and_cx_and_holds_cy(
 
 
 def test_replay_from_the_true_K_publishes_nothing_worse(replays):
-    """A good nominal stays: turns seed 13 (60 frames, 640x192) from the true K. Its window estimate ends at fx
-    +1.8 % with an inflated 1-sigma of 1.1 %; before the departure rule the gate published fx +5.2 % (3.6 sigma,
-    a held-out gain of 0.02 %) and then +2.2 % (1.9 sigma). Leaving the nominal needs 2.5 sigma and a 0.3 % gain."""
+    """A good nominal stays: turns seed 13 (60 frames, 640x192) from the true K. Before the departure rule the gate
+    published fx +5.2 % (3.6 sigma, a held-out gain of 0.02 %) and then +2.2 % (1.9 sigma). Leaving the nominal
+    needs 2.5 sigma and a 0.3 % gain. With the LK window scaled to the image (11 px here, 737fb0a) the candidates
+    pull less: up to fx +0.98 % (rounds 8-10), ending at -0.27 %; any of them published would have moved the focal
+    further from the truth than the issue's 0.5 % bar."""
     from selfcal_ros.core.gate import HoldReason
 
     r = replays["true_nominal"]
     assert r["initial_error"]["fx_pct"] == 0.0 and len(r["gate"]) > 20
-    assert any(abs(g["candidate"]["fx"] / r["truth"]["fx"] - 1) > 0.01 for g in r["gate"])   # the pull is there
+    assert any(abs(g["candidate"]["fx"] / r["truth"]["fx"] - 1) > 0.005 for g in r["gate"])   # the pull is there
     _never_worse(r)
     codes = {g["code"] for g in r["gate"]}
     assert codes <= {c.value for c in HoldReason} and HoldReason.ACCEPTED.value not in codes, codes
