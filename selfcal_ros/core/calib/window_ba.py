@@ -279,6 +279,8 @@ class WindowBundle:
                 T = None if prev is None else self._pnp(f.ids, f.pts, K, self.config.min_pnp_inliers)
                 if T is None and prev is not None:
                     T = self._essential(prev, f, K, depth_at, tracker.rejected)
+                if T is None and prev is not None:
+                    T = self._rotation_step(prev, f, K, tracker.rejected)
                 self.poses[f.kf] = T if T is not None else (np.eye(4) if prev is None else self.poses[prev.kf].copy())
             prev = f
         self._triangulate(tracker, depth_at)
@@ -313,6 +315,37 @@ class WindowBundle:
             scale = self._depth_scale(pa[inl.reshape(-1) > 0], pb[inl.reshape(-1) > 0], K, T_ab, a.kf, depth_at)
         T_ab[:3, 3] *= max(scale, 1e-6)
         return Ta @ np.linalg.inv(T_ab)
+
+    def _rotation_step(self, a: FrameTracks, b: FrameTracks, K: np.ndarray, rejected: set[int]) -> np.ndarray | None:
+        """T_world_cam of keyframe b when neither PnP nor the essential matrix gives one: the rotation from a to b
+        fitted to the shared tracks' rays (Kabsch, twice, the second time without rays more than 3x the median
+        angle off), and the previous step's translation (constant velocity). Why: in a fast turn a pair has
+        little translation for its rotation, recoverPose keeps too few points in front of both cameras, and the
+        landmarks from a round ago have left the view; a keyframe then started at its predecessor's pose, 5-10
+        deg off, and LM stalled (measured: a synthetic corner with movers at 1242x375, three such keyframes in
+        one round, the window cost 10^4 at the start and K never left its start value)."""
+        ia = {int(t): j for j, t in enumerate(a.ids.tolist()) if int(t) not in rejected}
+        pairs = [(ia[int(t)], j) for j, t in enumerate(b.ids.tolist()) if int(t) in ia]
+        if len(pairs) < 20:
+            return None
+        Kinv = np.linalg.inv(K)
+        ra = (Kinv @ np.c_[a.pts[[p for p, _ in pairs]], np.ones(len(pairs))].T).T
+        rb = (Kinv @ np.c_[b.pts[[q for _, q in pairs]], np.ones(len(pairs))].T).T
+        ra /= np.linalg.norm(ra, axis=1, keepdims=True)
+        rb /= np.linalg.norm(rb, axis=1, keepdims=True)
+        keep = np.ones(len(pairs), bool)
+        for _ in range(2):                    # rb = R ra, rays in the a and b camera frames
+            U, _s, Vt = np.linalg.svd(ra[keep].T @ rb[keep])
+            D = np.diag([1.0, 1.0, float(np.sign(np.linalg.det(Vt.T @ U.T)))])
+            R = Vt.T @ D @ U.T
+            err = np.linalg.norm(rb - ra @ R.T, axis=1)
+            keep = err <= 3.0 * max(float(np.median(err)), 1e-9)
+        Ta = self.poses[a.kf]
+        before = [k for k in sorted(self.poses) if k < a.kf]
+        step = np.linalg.inv(self.poses[before[-1]]) @ Ta if before else np.eye(4)
+        Tb = Ta @ step
+        Tb[:3, :3] = Ta[:3, :3] @ R.T
+        return Tb
 
     @staticmethod
     def _depth_scale(pa: np.ndarray, pb: np.ndarray, K: np.ndarray, T_ab: np.ndarray, kf: int, depth_at: DepthAt
@@ -580,12 +613,9 @@ class WindowBundle:
             cal = self.kind.at(values)
             for t in (1.0, 0.5, 0.25):
                 k_new = cal.retract(t * dk)
-                pinned = gtsam.NonlinearFactorGraph()
-                pinned.push_back(graph)
-                pinned.add(self.kind.prior(k_new, np.full(5, 1e-6), radial=1e-6))
                 start = gtsam.Values(values)
                 start.update(KEY_K(0), k_new)
-                trial = _optimize(pinned, start, cfg.k_inner_iterations, self.pause)
+                trial = _optimize(self._pinned(graph, k_new), start, cfg.k_inner_iterations, self.pause)
                 trial_cost = graph.error(trial)
                 if math.isfinite(trial_cost) and trial_cost < cost:
                     values, cost = trial, trial_cost
@@ -593,6 +623,13 @@ class WindowBundle:
             else:
                 break
         return values
+
+    def _pinned(self, graph: gtsam.NonlinearFactorGraph, cal) -> gtsam.NonlinearFactorGraph:
+        """`graph` with the calibration (lens included) held at `cal` by a tight prior."""
+        pinned = gtsam.NonlinearFactorGraph()
+        pinned.push_back(graph)
+        pinned.add(self.kind.prior(cal, np.full(5, 1e-6), radial=1e-6))
+        return pinned
 
     def _adopt_points(self, result: gtsam.Values, obs: dict[int, list[tuple[int, np.ndarray]]],
                       frames_kf: list[int], cal) -> tuple[set[int], float, int]:
