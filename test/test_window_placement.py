@@ -1,0 +1,87 @@
+"""Where the window bundle starts a new keyframe, and the tracker's LK window (core/calib/window_ba.py, tracks.py).
+
+A keyframe that neither PnP nor the essential matrix can place (a fast turn: little translation for the rotation,
+the old landmarks out of view) starts from the rotation fitted to its tracks' rays; one real case of the stall
+that fixed (a synthetic corner with movers and noise at 1242x375) and one exact case of the fit."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import torch
+
+from selfcal_ros.core.calib.tracks import FrameTracks, TrackerConfig, lk_params
+from selfcal_ros.core.calib.window_ba import WindowBundle
+from selfcal_ros.core.calib.window_estimator import Evidence, WindowEstimator
+from selfcal_ros.core.cameras.pinhole import PinholeCamera
+from selfcal_ros.core.keyframes import Keyframe
+from selfcal_ros.data.synthetic import generate
+
+
+def _pose(yaw_deg: float, t: tuple[float, float, float]) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(np.array([0.0, np.radians(yaw_deg), 0.0]))[0]
+    T[:3, 3] = t
+    return T
+
+
+def test_a_keyframe_without_pnp_or_essential_starts_from_its_rays_rotation():
+    """Keyframes 0 and 1 are posed (a 0.5 m step); keyframe 2 turned 6 deg about y and moved another 0.5 m. Its
+    rays' rotation and the previous step's translation give its start: the rotation within 0.2 deg (measured
+    0.056: the step's parallax, 20-80 m away, is what a rotation-only fit cannot absorb; the predecessor's pose
+    was 6 deg off), the position where constant velocity puts it. Six tracks 40 px off do not move the fit."""
+    rng = np.random.default_rng(0)
+    cam = PinholeCamera(1242, 375, 720.0, 720.0, 610.0, 180.0)
+    K = cam.K
+    ba = WindowBundle(cam)
+    ba.poses = {0: _pose(0.0, (0, 0, 0)), 1: _pose(3.0, (0, 0, 0.5))}
+    truth = _pose(9.0, (0, 0, 1.0))
+    X = np.c_[rng.uniform(-30, 30, 300), rng.uniform(-3, 3, 300), rng.uniform(20, 80, 300)]
+    X = X @ ba.poses[1][:3, :3].T + ba.poses[1][:3, 3]      # in front of keyframe 1
+
+    def seen(T: np.ndarray) -> np.ndarray:
+        pc = (X - T[:3, 3]) @ T[:3, :3]
+        q = pc @ K.T
+        return (q[:, :2] / q[:, 2:3]).astype(np.float32)
+
+    ids = np.arange(300)
+    b_pts = seen(truth)
+    b_pts[:6] += 40.0                                      # six tracks that do not fit
+    a, b = FrameTracks(1, 0.1, ids, seen(ba.poses[1])), FrameTracks(2, 0.2, ids, b_pts)
+    Tb = ba._rotation_step(a, b, K, set())
+    R_err = cv2.Rodrigues(Tb[:3, :3].T @ truth[:3, :3])[0]
+    assert np.degrees(np.linalg.norm(R_err)) < 0.2
+    step = np.linalg.inv(ba.poses[0]) @ ba.poses[1]
+    assert np.allclose(Tb[:3, 3], (ba.poses[1] @ step)[:3, 3])
+    assert ba._rotation_step(a, FrameTracks(2, 0.2, ids[:10], b_pts[:10]), K, set()) is None   # too few to fit
+
+
+def test_a_fast_turn_with_movers_leaves_its_start_focal():
+    """The first 24 frames of a synthetic corner (seed 6, 1242x375) with 3 moving cars, 2 grey levels of noise and
+    +-20 % exposure, from fx +10 % and cx -12.2 px. Keyframes 8-10 have too few landmarks for PnP and too little
+    translation for the essential matrix. Started at their predecessor's pose, the window's cost began each round
+    at ~10^4 and K stayed at its start, +10.00 %, for every round of the clip (d411102^). From the rays' rotation
+    it converges: measured fx +2.30 % at frame 23 (+1.40 % at frame 50)."""
+    seq = generate("corner", 24, 6, 1242, 375, movers=3, noise=2.0, exposure=0.2)
+    K = seq.K
+    truth = PinholeCamera(1242, 375, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+    start = PinholeCamera(1242, 375, 1.1 * truth.fx, 1.1 * truth.fy, truth.cx - 12.2, truth.cy + 3.46)
+    est = WindowEstimator()
+    depth = lambda x: torch.full((len(x), 1, x.shape[2], x.shape[3]), 15.0)    # noqa: E731 (sets the scale only)
+    last = None
+    for i, im in enumerate(seq.images):
+        net = torch.from_numpy(cv2.resize(im, (320, 96))).permute(2, 0, 1).float() / 255
+        est.push(Keyframe(i, 0.1 * i, net, grey=cv2.cvtColor(im, cv2.COLOR_RGB2GRAY)))
+        if i % 6 == 5:
+            out = est.run_round(start, depth)
+            last = out if isinstance(out, Evidence) else last
+    assert last is not None
+    assert abs(last.candidate.fx / truth.fx - 1) < 0.05, last.candidate
+    assert last.result.variance_factor < 1.0, last.result.variance_factor     # the solve converged
+
+
+def test_the_lk_window_covers_the_same_angle_at_any_width():
+    """21 px at KITTI's 1242 px width, 11 px at 640 (measured there: 0.23 px of drift a pair against 0.51 px with
+    21 px, bench/NOTES.md session 15), odd, never below 9."""
+    cfg = TrackerConfig()
+    sides = {w: lk_params(cfg, w)["winSize"][0] for w in (320, 640, 1242, 1920)}
+    assert sides == {320: 9, 640: 11, 1242: 21, 1920: 33}
