@@ -38,11 +38,15 @@ PARAMS = ("fx", "fy", "cx", "cy")
 @dataclass(frozen=True)
 class WindowConfig:
     huber_px: float = 1.0
-    iterations: int = 20
+    # 40 LM iterations and 20 calibration steps a round (were 20 and 6): the focal direction converges slowly (see
+    # `_k_steps`), and a round that stops short leaves a start-dependent K. Measured, turns seed 21 at 1242x375 from
+    # 0.85 / 0.9 / 1.1 / 1.2 x f (replays, learned path off): published fx spread 0.89 -> 0.48 %; synthetic turns
+    # at 640x192, seeds 0-2 and 11-15 (window alone): the same to 0.05 % but for seed 1 (+0.07 -> +0.43 %).
+    iterations: int = 40
     ab_iterations: int = 20
     # Calibration steps after the joint solve (see `_k_steps`): each a Gauss-Newton step of K from the full
     # system, then the poses and points re-fitted with K pinned (at most `k_inner_iterations`).
-    k_steps: int = 6
+    k_steps: int = 20
     k_inner_iterations: int = 8
     k_steps_max_sigma: float = 0.05  # only when K's focal is known to this (relative 1-sigma); each step <= 3 sigma
     # Landmark prior sigma relative to its learned depth; 0 = none (the default: the scale is held by one distance
