@@ -60,7 +60,7 @@ def test_a_fast_turn_with_movers_leaves_its_start_focal():
     +-20 % exposure, from fx +10 % and cx -12.2 px. Keyframes 8-10 have too few landmarks for PnP and too little
     translation for the essential matrix. Started at their predecessor's pose, the window's cost began each round
     at ~10^4 and K stayed at its start, +10.00 %, for every round of the clip (d411102^). From the rays' rotation
-    it converges: measured fx +2.30 % at frame 23 (+1.40 % at frame 50)."""
+    it converges: measured fx +2.30 % at frame 23 (+1.40 % at frame 50; both at d411102)."""
     seq = generate("corner", 24, 6, 1242, 375, movers=3, noise=2.0, exposure=0.2)
     K = seq.K
     truth = PinholeCamera(1242, 375, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
