@@ -155,3 +155,33 @@ def test_leaving_the_nominal_takes_more_sigmas_and_a_real_A_B_gain_than_refining
     for _ in range(3):
         dd = d.decide(far, NOMINAL, TURN, lambda c: flat[c], observed=observed, sigma_px=sigma)
     assert dd.accepted, dd.reason
+
+
+def test_a_candidate_far_outside_the_accepted_estimate_is_held_as_inconsistent():
+    """After an accept, the gate remembers the sigma it was accepted at. A later stable candidate more than
+    `max_refine_sigmas` combined sigmas away (the two estimates cannot both describe one camera: a knocked mount, a
+    broken solve) is held with INCONSISTENT, whatever its A/B gain; one 3 sigmas away is refined as before. Without
+    an accept in this gate (a resumed published K) only the candidate's sigma counts."""
+    from selfcal_ros.core.gate import HoldReason
+
+    observed = {"fx": True, "fy": True, "cx": False, "cy": False}
+    sigma = {"fx": 2.0, "fy": 2.0, "cx": 10.0, "cy": 10.0}
+    gate = ConfidenceGate(GateConfig(), NOMINAL)
+    for _ in range(3):
+        d = gate.decide(GOOD, NOMINAL, TURN, lower_for(GOOD), observed=observed, sigma_px=sigma)
+    assert d.accepted and gate.accepted_sigma["fx"] == 2.0, d.reason
+    jump = GOOD.with_values({"fx": GOOD.fx + 30.0, "fy": GOOD.fy + 30.0})      # 30 / hypot(2, 2) = 10.6 sigmas
+    for _ in range(3):
+        d = gate.decide(jump, GOOD, TURN, lower_for(jump), observed=observed, sigma_px=sigma)
+    assert not d.accepted and d.code == HoldReason.INCONSISTENT and "10.6" in d.reason, d.reason
+    step = GOOD.with_values({"fx": GOOD.fx + 8.5, "fy": GOOD.fy + 8.5})        # 3.0 sigmas
+    gate.reset()
+    assert gate.accepted_sigma == {}
+    gate.accepted_sigma["fx"] = gate.accepted_sigma["fy"] = 2.0
+    for _ in range(3):
+        d = gate.decide(step, GOOD, TURN, lower_for(step), observed=observed, sigma_px=sigma)
+    assert d.accepted and d.camera.fx == step.fx, d.reason
+    fresh = ConfidenceGate(GateConfig(), NOMINAL)                              # no accept: 15 of its own sigmas
+    for _ in range(3):
+        d = fresh.decide(jump, GOOD, TURN, lower_for(jump), observed=observed, sigma_px=sigma)
+    assert d.code == HoldReason.INCONSISTENT and "15.0" in d.reason, d.reason

@@ -48,6 +48,11 @@ class GateConfig:
     # 3.6 sigma for a 0.02 % A/B gain, and fx 0.9-2.2 % or cx 4-6 px at 1.5-1.9 sigma (bench/NOTES.md, session 9).
     departure_sigmas: float = 2.5
     min_departure_gain: float = 0.003
+    # An accepted value (not the nominal's) is not replaced by one more than this many combined sigmas away (the
+    # candidate's and the one it was accepted at): two estimates of one camera that far apart mean the window mixes
+    # two cameras or the solve broke, not a refinement. Why: after a sudden 30 px image shift (a knocked mount),
+    # synthetic turns at 640x192 refined an accepted fx -2.8 % to +24.4 % (14 sigma; a 5.5 % A/B gain).
+    max_refine_sigmas: float = 5.0
 
 
 class HoldReason(str, Enum):
@@ -63,6 +68,7 @@ class HoldReason(str, Enum):
     DIVERGED = "diverged"
     NO_EVIDENCE = "no_evidence"       # the estimator produced nothing (too few tracks, a failed solve)
     DISAGREEMENT = "disagreement"     # the learned and the geometric K disagree beyond their combined sigma
+    INCONSISTENT = "inconsistent"     # the candidate is far outside the accepted estimate's uncertainty
 
 
 @dataclass(frozen=True)
@@ -135,14 +141,17 @@ class ConfidenceGate:
     config: GateConfig
     state: CalibrationState | Camera
     history: deque = field(default_factory=deque)
+    # per parameter: the 1-sigma (image px) the published value was accepted at (none before an accept)
+    accepted_sigma: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if not isinstance(self.state, CalibrationState):
             self.state = CalibrationState(self.state)
 
     def reset(self) -> None:
-        """Forget the candidate history."""
+        """Forget the candidate history (and the sigmas of the accepts: a new reference, size or start)."""
         self.history.clear()
+        self.accepted_sigma.clear()
 
     @staticmethod
     def _at_nominal(published, nominal) -> dict[str, bool]:
@@ -253,6 +262,17 @@ class ConfidenceGate:
             return hold(HoldReason.UNCERTAIN, f"hold: uncertain, 1-sigma {text} of fx > {100 * cfg.max_uncertainty:.2f} %",
                         math.sqrt(stab_conf * exc_conf) * 0.5, spread=spread)
 
+        if sigma_px is not None:
+            jumps = {n: abs(candidate.as_dict()[n] - published.as_dict()[n]) / math.hypot(
+                sigma_px.get(n, math.inf), self.accepted_sigma.get(n, 0.0)) for n in names
+                if n in PARAM_NAMES and take[n] and not at_nominal[n]}
+            far = {n: v for n, v in jumps.items() if v > cfg.max_refine_sigmas}
+            if far:
+                text = ", ".join(f"{n} {v:.1f}" for n, v in far.items())
+                return hold(HoldReason.INCONSISTENT, f"hold: inconsistent with the accepted estimate ({text} combined "
+                            f"sigmas > {cfg.max_refine_sigmas:g}): a changed camera or a broken solve",
+                            math.sqrt(stab_conf * exc_conf) * 0.5, spread=spread)
+
         moved = {n: abs(getattr(proposal, n) - getattr(published, n)) / published.fx for n in names
                  if not _is_shape(n)}
         shape = [n for n in names if _is_shape(n)]
@@ -282,6 +302,8 @@ class ConfidenceGate:
             leaving = f" to leave the nominal's {', '.join(departing)}" if need > cfg.min_loss_gain else ""
             return hold(HoldReason.AB_FAILED, f"hold: A/B test failed, {ab}, need a gain > {100 * need:.2f} %"
                         f"{leaving}", conf, loss_candidate=loss_c, loss_published=loss_p, spread=spread)
+        if sigma_px is not None:
+            self.accepted_sigma.update({n: sigma_px[n] for n in changed if n in sigma_px})
         return GateDecision(True, f"accepted: {ab}; spread {100 * spread:.2f} % over {cfg.stable_rounds} rounds; "
                             f"{excitation_text}; changed {', '.join(changed)}{kept_text}",
                             float(min(max(conf, 0.0), 1.0)), proposal, proposal, obs, changed, loss_c, loss_p, spread,
