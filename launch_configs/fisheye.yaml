@@ -47,6 +47,7 @@ recalibrator:
     min_change: 0.001
     min_change_sigmas: 1.0
     departure_sigmas: 2.5
+    max_refine_sigmas: 5.0
     min_departure_gain: 0.003
     max_uncertainty: 0.02
     aggregate_rounds: 5

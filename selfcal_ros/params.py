@@ -102,6 +102,9 @@ PARAMS: tuple[ParamSpec, ...] = (
               "(inflated) 1-sigmas away from its published value", 0.0, 100.0),
     ParamSpec("departure_sigmas", 2.5, "Window estimator: a parameter still at its nominal value leaves it only "
               "when the candidate is this many 1-sigmas away", 0.0, 100.0),
+    ParamSpec("max_refine_sigmas", 5.0, "Window estimator: an accepted value is not replaced by a candidate more "
+              "than this many combined 1-sigmas away (a changed camera or a broken solve: hold, inconsistent)",
+              0.0, 1000.0),
     ParamSpec("min_departure_gain", 0.003, "Window estimator: relative held-out reprojection-cost gain the A/B "
               "test must exceed when a parameter leaves its nominal value", 0.0, 1.0),
     ParamSpec("max_uncertainty", 0.02, "Window and bundle estimators: largest 1-sigma of a changed "

@@ -185,3 +185,14 @@ def test_a_candidate_far_outside_the_accepted_estimate_is_held_as_inconsistent()
     for _ in range(3):
         d = fresh.decide(jump, GOOD, TURN, lower_for(jump), observed=observed, sigma_px=sigma)
     assert d.code == HoldReason.INCONSISTENT and "15.0" in d.reason, d.reason
+    # The node's parameter reaches the gate: with a 20-sigma limit (the parameter table's value) the jump is taken.
+    from selfcal_ros.core.calib.config import CalibratorConfig
+    from selfcal_ros.params import load_params_yaml
+    from pathlib import Path
+
+    table = load_params_yaml(str(Path(__file__).resolve().parents[1] / "launch_configs" / "default.yaml"))
+    assert CalibratorConfig.from_params(table).gate.max_refine_sigmas == GateConfig().max_refine_sigmas
+    loose = ConfidenceGate(CalibratorConfig.from_params({**table, "max_refine_sigmas": 20.0}).gate, NOMINAL)
+    for _ in range(3):
+        d = loose.decide(jump, GOOD, TURN, lower_for(jump), observed=observed, sigma_px=sigma)
+    assert d.accepted and d.camera.fx == jump.fx, d.reason

@@ -263,7 +263,7 @@ class ConfidenceGate:
                         math.sqrt(stab_conf * exc_conf) * 0.5, spread=spread)
 
         if sigma_px is not None:
-            jumps = {n: abs(candidate.as_dict()[n] - published.as_dict()[n]) / math.hypot(
+            jumps = {n: abs(c[n] - p[n]) / math.hypot(
                 sigma_px.get(n, math.inf), self.accepted_sigma.get(n, 0.0)) for n in names
                 if n in PARAM_NAMES and take[n] and not at_nominal[n]}
             far = {n: v for n, v in jumps.items() if v > cfg.max_refine_sigmas}
@@ -283,7 +283,7 @@ class ConfidenceGate:
         changed = tuple(n for n in names if moved.get(n, 0.0) >= cfg.min_change)
         if change < cfg.min_change:
             if sigma_px is not None and not any(take[n] for n in names):
-                text = ", ".join(f"{n} {abs(candidate.as_dict()[n] - published.as_dict()[n]):.2f} < "
+                text = ", ".join(f"{n} {abs(c[n] - p[n]):.2f} < "
                                  f"{k[n] * sigma_px.get(n, math.inf):.2f} px" for n in names)
                 return hold(HoldReason.NO_CHANGE, f"hold: candidate within {cfg.min_change_sigmas:g} sigma of the "
                             f"published K, {cfg.departure_sigmas:g} of the nominal ({text})",

@@ -289,17 +289,25 @@ class WindowBundle:
             prev = f
         self._triangulate(tracker, depth_at)
 
+    @staticmethod
+    def _shared(a: FrameTracks, b: FrameTracks, rejected: set[int]) -> tuple[np.ndarray, np.ndarray] | None:
+        """The pixels (N, 2) float64 in a and in b of the tracks both keyframes see (not rejected), or None when
+        fewer than 20 are shared."""
+        ia = {int(t): j for j, t in enumerate(a.ids.tolist()) if int(t) not in rejected}
+        pairs = [(ia[int(t)], j) for j, t in enumerate(b.ids.tolist()) if int(t) in ia]
+        if len(pairs) < 20:
+            return None
+        return (a.pts[[p for p, _ in pairs]].astype(np.float64), b.pts[[q for _, q in pairs]].astype(np.float64))
+
     def _essential(self, a: FrameTracks, b: FrameTracks, K: np.ndarray, depth_at: DepthAt, rejected: set[int]
                    ) -> np.ndarray | None:
         """T_world_cam of keyframe b from the essential matrix with keyframe a (posed), or None. The baseline is
         the previous step's length; for the window's first pair, the median ratio of learned depth to the
         triangulated depth (1 m when the net gives nothing usable)."""
-        ia = {int(t): j for j, t in enumerate(a.ids.tolist()) if int(t) not in rejected}
-        pairs = [(ia[int(t)], j) for j, t in enumerate(b.ids.tolist()) if int(t) in ia]
-        if len(pairs) < 20:
+        shared = self._shared(a, b, rejected)
+        if shared is None:
             return None
-        pa = a.pts[[p for p, _ in pairs]].astype(np.float64)
-        pb = b.pts[[q for _, q in pairs]].astype(np.float64)
+        pa, pb = shared
         if np.median(np.linalg.norm(pb - pa, axis=1)) < 0.5:
             return None
         E, inl = cv2.findEssentialMat(pa, pb, K, cv2.RANSAC, 0.999, 1.0)
@@ -328,16 +336,16 @@ class WindowBundle:
         landmarks from a round ago have left the view; a keyframe then started at its predecessor's pose, 5-10
         deg off, and LM stalled (measured: a synthetic corner with movers at 1242x375, three such keyframes in
         one round, the window cost 10^4 at the start and K never left its start value)."""
-        ia = {int(t): j for j, t in enumerate(a.ids.tolist()) if int(t) not in rejected}
-        pairs = [(ia[int(t)], j) for j, t in enumerate(b.ids.tolist()) if int(t) in ia]
-        if len(pairs) < 20:
+        shared = self._shared(a, b, rejected)
+        if shared is None:
             return None
+        pa, pb = shared
         Kinv = np.linalg.inv(K)
-        ra = (Kinv @ np.c_[a.pts[[p for p, _ in pairs]], np.ones(len(pairs))].T).T
-        rb = (Kinv @ np.c_[b.pts[[q for _, q in pairs]], np.ones(len(pairs))].T).T
+        ra = (Kinv @ np.c_[pa, np.ones(len(pa))].T).T
+        rb = (Kinv @ np.c_[pb, np.ones(len(pb))].T).T
         ra /= np.linalg.norm(ra, axis=1, keepdims=True)
         rb /= np.linalg.norm(rb, axis=1, keepdims=True)
-        keep = np.ones(len(pairs), bool)
+        keep = np.ones(len(pa), bool)
         for _ in range(2):                    # rb = R ra, rays in the a and b camera frames
             U, _s, Vt = np.linalg.svd(ra[keep].T @ rb[keep])
             D = np.diag([1.0, 1.0, float(np.sign(np.linalg.det(Vt.T @ U.T)))])
