@@ -92,6 +92,8 @@ def test_the_registry_builds_every_model_by_name_and_from_camera_info():
         # What callers read instead of asking for a class: the lens, the field of view, the wire format's fit.
         info, rms = cam.camera_info_and_residual("cam0", [0.0] * 5, "plumb_bob")
         assert info["frame_id"] == "cam0"
+        # one signature for every camera: what it publishes is what its CameraInfo says
+        assert cam.to_camera_info("cam0", [0.0] * 5, "plumb_bob") == info
         if cam.model_name == "pinhole":
             assert cam.fov_deg is None and rms is None and info["distortion_model"] == "plumb_bob"
         else:

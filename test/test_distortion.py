@@ -55,7 +55,7 @@ def test_published_camera_info_pairs_K_with_the_held_D_and_P_is_the_rectified_K(
     rectified image is the undistorted image with the same K. Checked against OpenCV: rectifying raw pixels with
     (K, D, R, P) gives the undistorted pinhole pixels, and projecting those rays through (K, D) gives the raw back."""
     cam = PinholeCamera(640, 192, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
-    info = cam.to_camera_info(PLUMB["d"], "plumb_bob")
+    info = cam.to_camera_info(d=PLUMB["d"], distortion_model="plumb_bob")
     assert info["d"] == PLUMB["d"] and info["distortion_model"] == "plumb_bob"
     P = np.array(info["p"]).reshape(3, 4)
     R = np.array(info["r"]).reshape(3, 3)

@@ -100,7 +100,7 @@ def test_a_whole_session_without_ros(tiny_model, tmp_path):  # noqa: F811
     s.announce()
     assert s.loaded is not None and sent == [] and session_status(s)[0] == WARN    # nothing to publish yet
     nominal = PinholeCamera(320, 96, 190.0, 188.0, 160.0, 48.0)
-    s.on_camera_info(nominal.to_camera_info([0.0] * 5, "plumb_bob"))
+    s.on_camera_info(nominal.to_camera_info(d=[0.0] * 5, distortion_model="plumb_bob"))
     assert s.published == nominal and sent[-1][0]["k"][0] == 190.0 and sent[-1][1] is None
     frames = generate("turns", frames=12, seed=0, width=320, height=96).images
     for i, im in enumerate(frames):

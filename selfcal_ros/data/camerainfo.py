@@ -40,7 +40,7 @@ def perturb_K(K: np.ndarray, error: float, seed: int) -> np.ndarray:
 def camera_info_dict(K: np.ndarray, width: int, height: int, frame_id: str = "camera",
                      d: list[float] | None = None, distortion_model: str = "plumb_bob") -> dict:
     """CameraInfo plain data of K (3, 3, no skew) and D: PinholeCamera.to_camera_info, the one codec."""
-    return PinholeCamera.from_K(K, int(width), int(height)).to_camera_info(d, distortion_model, frame_id)
+    return PinholeCamera.from_K(K, int(width), int(height)).to_camera_info(frame_id, d, distortion_model)
 
 
 def K_from_camera_info(info: dict) -> np.ndarray:

@@ -60,8 +60,10 @@ class Camera(ABC):
         """The same camera for the image resized to (width, height) (the pixel-centre rule)."""
 
     @abstractmethod
-    def to_camera_info(self, frame_id: str = "") -> dict:
-        """CameraInfo plain data (sensor_msgs field names)."""
+    def to_camera_info(self, frame_id: str = "", d: list[float] | None = None,
+                       distortion_model: str = "plumb_bob") -> dict:
+        """CameraInfo plain data (sensor_msgs field names). d, distortion_model: a pinhole's held lens; a camera
+        that carries its own D (DistortedPinhole) or fits one (a fisheye's equidistant) ignores them."""
 
     @abstractmethod
     def camera_info_and_residual(self, frame_id: str = "", d: list[float] | None = None,

@@ -161,8 +161,10 @@ class FisheyeCamera(Camera):
         K, D, rms = _equidistant_cached(self.model, self.width, self.height, self.params, self.fov_deg, float(step))
         return K.copy(), D.copy(), rms
 
-    def to_camera_info(self, frame_id: str = "", step: float | None = None) -> dict:
-        """CameraInfo plain data, distortion_model "equidistant", K and D = (k1..k4) fitted to this model."""
+    def to_camera_info(self, frame_id: str = "", d: list[float] | None = None, distortion_model: str = "",
+                       step: float | None = None) -> dict:
+        """CameraInfo plain data, distortion_model "equidistant", K and D = (k1..k4) fitted to this model (d and
+        distortion_model are a pinhole's, ignored)."""
         return self.camera_info_and_residual(frame_id, step=step)[0]
 
     def camera_info_and_residual(self, frame_id: str = "", d: list[float] | None = None,

@@ -117,9 +117,12 @@ class PinholeCamera(Camera):
             k = [p[0], p[1], p[2], p[4], p[5], p[6], p[8], p[9], p[10]]
         return cls.from_K(np.array(k).reshape(3, 3), width, height)
 
-    def to_camera_info(self, d: list[float] | None = None, distortion_model: str = "plumb_bob",
-                       frame_id: str = "") -> dict:
-        """CameraInfo plain data (sensor_msgs field names); R = I, P = [K | 0]."""
+    def to_camera_info(self, frame_id: str = "", d: list[float] | None = None,
+                       distortion_model: str = "plumb_bob") -> dict:
+        """CameraInfo plain data (sensor_msgs field names); R = I, P = [K | 0]; d, distortion_model: the held lens
+        (a DistortedPinhole publishes its own)."""
+        if self.lens is not None:
+            d, distortion_model = list(self.lens.coeffs), self.lens.model
         return {"width": self.width, "height": self.height, "distortion_model": distortion_model,
                 "d": [float(x) for x in (d if d is not None else [0.0] * 5)],
                 "k": [self.fx, 0.0, self.cx, 0.0, self.fy, self.cy, 0.0, 0.0, 1.0],
@@ -129,9 +132,7 @@ class PinholeCamera(Camera):
 
     def camera_info_and_residual(self, frame_id: str = "", d: list[float] | None = None,
                                  distortion_model: str = "plumb_bob") -> tuple[dict, None]:
-        if self.lens is not None:           # a refined lens (DistortedPinhole) is published with its K
-            d, distortion_model = list(self.lens.coeffs), self.lens.model
-        return self.to_camera_info(d, distortion_model, frame_id), None
+        return self.to_camera_info(frame_id, d, distortion_model), None
 
     @classmethod
     def load_yaml(cls, path: str | Path) -> PinholeCamera:
