@@ -47,3 +47,30 @@ def test_each_estimator_proposes_and_its_ab_prefers_the_truth(seq, name):
     # the calibrator's own round goes through the same estimator and the gate, and names why it decided
     est = cal.run_round()
     assert est.reason and est.decision.code is not None
+
+
+def test_the_window_ab_is_not_decided_by_a_few_wild_observations(seq):
+    """The held-out cost counts an observation beyond outlier_px like one behind the camera (a bounded cost): a
+    few wild tracks on a held-out keyframe (a mover, a reflection, a track that jumped) must not outweigh the
+    other keyframes' evidence. Before, the linear Huber tail let one 1000 px observation add 1000 / n to the mean:
+    on real KITTI pixels through a turn the costs jumped 0.6 -> 10 -> 51 between rounds."""
+    cfg = CalibratorConfig(net_width=0, net_height=0, estimator="window", learn_online=False,
+                           min_principal_point_fov_deg=0.0)
+    cal = OnlineCalibrator(SelfCalModel(ModelConfig(width=160, height=64)), PinholeCamera.from_K(seq.K_nominal, W, H),
+                           cfg)
+    for i in range(len(seq.images)):
+        cal.add_frame(float(seq.stamps[i]), seq.images[i], depth=seq.depth[i])
+    cal.run_round()
+    window = cal.method.window
+    truth = PinholeCamera.from_K(seq.K, W, H)
+    wrong = truth.with_values({"fx": 1.1 * truth.fx, "fy": 1.1 * truth.fy})
+    good, bad = window.held_out_cost(truth), window.held_out_cost(wrong)
+    assert good < bad, (good, bad)
+    held = [f for f in window.tracker.frames if window.is_held(f.kf)]
+    assert held
+    for f in held:                         # 3 tracks of each held-out keyframe jump 1000 px
+        f.pts[:3] += 1000.0
+    wild_good, wild_bad = window.held_out_cost(truth), window.held_out_cost(wrong)
+    # the ranking stands, and the wild tracks add at most their capped cost (3.5 each; before: +44 on the mean)
+    assert wild_good < wild_bad, (good, bad, wild_good, wild_bad)
+    assert wild_good - good < 1.0, (good, wild_good)

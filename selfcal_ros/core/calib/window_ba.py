@@ -699,10 +699,12 @@ class WindowBundle:
         """Cross-validated reprojection cost of K = `camera` (tracking size): the training keyframes' poses and
         landmarks are re-fitted with K fixed there (ab_iterations LM iterations, warm-started), then each held-out
         keyframe gets its pose by PnP at that K on those landmarks, and its observations of them are scored with
-        the Huber cost (huber_px) per observation. The held-out keyframes never shape the structure they are
-        scored against; a re-fit of their own landmarks (two views, free points) could absorb a wrong K almost
-        entirely (measured: a 1 % against a 15 % wrong focal scored within 0.01 %). NaN when there is nothing to
-        compare on. lens: the camera's D (refine_distortion), else the window's."""
+        the Huber cost (huber_px) per observation, a residual beyond outlier_px counted as outlier_px (as a point
+        behind the camera is): a few wild observations must not outweigh the rest (measured, real KITTI pixels
+        through a +-12 deg turn: uncapped means jumped 0.6 -> 10 -> 51 between rounds). The held-out keyframes
+        never shape the structure they are scored against; a re-fit of their own landmarks (two views, free points)
+        could absorb a wrong K almost entirely (measured: a 1 % against a 15 % wrong focal scored within 0.01 %).
+        NaN when there is nothing to compare on. lens: the camera's D (refine_distortion), else the window's."""
         cfg = self.config
         kind = CalKind(lens if lens is not None else self.kind.lens, False, self.kind.r_max)
         frames_kf = [f.kf for f in tracker.frames]
@@ -738,6 +740,7 @@ class WindowBundle:
             pc = (cv2.Rodrigues(rvec)[0] @ obj.T + tvec.reshape(3, 1)).T
             front = pc[:, 2] > 1e-6
             r = np.linalg.norm(kind.project(pc[front], K) - img[front], axis=1)
+            r = np.minimum(r, cfg.outlier_px)     # an outlier costs what a point behind the camera costs
             behind = int((~front).sum())          # scored as an outlier residual
             total += float(np.where(r <= h, 0.5 * r * r, h * (r - 0.5 * h)).sum())
             total += behind * h * (cfg.outlier_px - 0.5 * h)
