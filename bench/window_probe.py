@@ -53,6 +53,8 @@ def main() -> int:
     ap.add_argument("--exposure", type=float, default=0.0, help="synthetic: exposure changes, relative")
     ap.add_argument("--refine", type=float, default=None, metavar="SCALE",
                     help="with --lens: refine k1, k2 from SCALE x the true ones (else D is held at the truth)")
+    ap.add_argument("--hold-k", action="store_true",
+                    help="hold K at the start (nothing free): does the trajectory itself hold together?")
     a = ap.parse_args()
     lens = (LensDistortion("plumb_bob", (*map(float, a.lens.split(",")), 0.0, 0.0, 0.0)) if a.lens else None)
     if a.kitti_rotated is not None:
@@ -91,14 +93,14 @@ def main() -> int:
         est.push(Keyframe(i, 0.1 * i, net, grey=cv2.cvtColor(im, cv2.COLOR_RGB2GRAY)))
         if not ((i >= 4 and i % a.every == a.every - 1) or i == len(images) - 1):
             continue
-        ev = est.run_round(start, depth)
+        ev = est.run_round(start, depth, ()) if a.hold_k else est.run_round(start, depth)
         if isinstance(ev, NoEvidence):
             print(i, ev.reason)
             continue
         c, r, s = ev.candidate, ev.result, ev.sigma_px
         print(f"kf {i} {ev.ms_per_keyframe:.0f}ms/kf fx {100 * (c.fx / truth.fx - 1):+.2f}% "
               f"cx {c.cx - truth.cx:+.2f} cy {c.cy - truth.cy:+.2f} sig {100 * s['fx'] / c.fx:.2f}% "
-              f"{s['cx']:.2f} {s['cy']:.2f} lm {r.landmarks} rms {r.rms_px:.2f} "
+              f"{s['cx']:.2f} {s['cy']:.2f} lm {r.landmarks} rms {r.rms_px:.2f} var {r.variance_factor:.2f} "
               f"obs {''.join(k for k, v in ev.observed.items() if v)} "
               f"exc y{ev.excitation['yaw']:.1f}/p{ev.excitation['pitch']:.1f} "
               + (f"k1 {c.lens.coeffs[0] - lens.coeffs[0]:+.4f} k2 {c.lens.coeffs[1] - lens.coeffs[1]:+.4f} "
