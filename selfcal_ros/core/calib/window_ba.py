@@ -78,49 +78,19 @@ class WindowResult:
     diverged: bool = False                   # not ok because the solve ran off (non-finite): nothing was adopted
 
 
-@dataclass(frozen=True)
-class Cheirality:
-    """Counts the observations whose landmark lies behind the camera that sees it.
-
-    Why: GTSAM's GeneralSFMFactor2 (the calibration a variable) catches its CheiralityException and scores such
-    an observation 0, with zero Jacobians. So LM can lower the cost by moving landmarks (or keyframes) until they
-    sit behind the cameras that see them, and a window can fold over: on the real KITTI frames, with K held at
-    the truth, a round ended with every landmark behind the first seven keyframes."""
-    kf: np.ndarray       # (M,) keyframe of each observation
-    tid: np.ndarray      # (M,) its landmark
-
-    @property
-    def size(self) -> int:
-        return len(self.kf)
-
-    def __call__(self, values: gtsam.Values) -> int:
-        kfs, ki = np.unique(self.kf, return_inverse=True)
-        tids, ti = np.unique(self.tid, return_inverse=True)
-        T = np.array([values.atPose3(X(int(k))).matrix() for k in kfs])          # (K, 4, 4) T_world_cam
-        P = np.array([values.atPoint3(L(int(t))) for t in tids])                  # (N, 3)
-        z = np.einsum("mi,mi->m", T[ki, :3, 2], P[ti] - T[ki, :3, 3])            # depth in the camera
-        return int(np.count_nonzero(z <= 0.0))
-
-
 def _optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, iterations: int,
-              pause: Callable[[], None] | None = None, behind: Cheirality | None = None) -> gtsam.Values:
+              pause: Callable[[], None] | None = None) -> gtsam.Values:
     """GTSAM Levenberg-Marquardt, one iteration per call into C++, `pause()` before each. GTSAM holds the GIL
     inside a call (one iteration: 40-100 ms on a 60-keyframe window at 640x192), so a caller that must not starve
-    another thread (the node's image ingest) yields there. Same stopping rule as optimize(): GTSAM's own check.
-    behind: an iteration that puts more observations behind their cameras than the start had (plus 0.1 %) is
-    undone and the solve stops there (see Cheirality)."""
+    another thread (the node's image ingest) yields there. Same stopping rule as optimize(): GTSAM's own check."""
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(iterations)
     opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
     err = opt.error()
-    limit = behind(values) + max(3, behind.size // 1000) if behind is not None else 0
     while opt.iterations() < iterations:
         if pause is not None:
             pause()
-        last = gtsam.Values(opt.values()) if behind is not None else None
         opt.iterate()
-        if behind is not None and behind(opt.values()) > limit:
-            return last
         new = opt.error()
         if not math.isfinite(new) or gtsam.checkConvergence(params, err, new):
             break
@@ -278,7 +248,6 @@ class WindowBundle:
     priors: dict[int, tuple[int, float]] = field(default_factory=dict)   # track -> (keyframe, learned z-depth)
     pause: Callable[[], None] | None = None    # called between solver iterations: lets a busier thread run
     kind: CalKind = field(default_factory=CalKind)   # the lens of the raw tracks (held), none by default
-    _behind: Cheirality | None = field(default=None, init=False, repr=False)   # the solve in progress
 
     def reset(self, camera: PinholeCamera | None = None) -> None:
         if camera is not None:
@@ -288,7 +257,7 @@ class WindowBundle:
         self.priors.clear()
 
     # -- initialisation of what the window has not seen yet ---------------------------------------------------
-    def _place(self, tracker: WindowTracker, depth_at: DepthAt, train_kf: set[int]) -> None:
+    def _place(self, tracker: WindowTracker, depth_at: DepthAt) -> None:
         """Poses for new keyframes, points for tracks that now have the parallax to be triangulated.
 
         Depth-free on purpose: a depth net that has never seen the vehicle's roads put PnP starts tens of degrees
@@ -318,7 +287,7 @@ class WindowBundle:
                     T = self._rotation_step(prev, f, K, tracker.rejected)
                 self.poses[f.kf] = T if T is not None else (np.eye(4) if prev is None else self.poses[prev.kf].copy())
             prev = f
-        self._triangulate(tracker, depth_at, train_kf)
+        self._triangulate(tracker, depth_at)
 
     @staticmethod
     def _shared(a: FrameTracks, b: FrameTracks, rejected: set[int]) -> tuple[np.ndarray, np.ndarray] | None:
@@ -406,18 +375,17 @@ class WindowBundle:
         # (measured: a live node's first window started 1e-3 too small and every landmark failed the depth tests).
         return float(np.clip(np.median(d[ok] / z[ok]), 0.02, 5.0))
 
-    def _triangulate(self, tracker: WindowTracker, depth_at: DepthAt, train_kf: set[int]) -> None:
-        """Landmarks for the unplaced tracks whose rays, from their first posed training observation to their
-        latest, are at least min_parallax_deg apart: linear triangulation over those two views, kept when in front
-        of both and within 2 px of both observations. Training keyframes only: a held-out keyframe's pose is never
-        solved, and a landmark triangulated from it starts wherever that pose's error puts it."""
+    def _triangulate(self, tracker: WindowTracker, depth_at: DepthAt) -> None:
+        """Landmarks for the unplaced tracks whose rays, from their first posed observation to their latest, are at
+        least min_parallax_deg apart: linear triangulation over those two views, kept when in front of both and
+        within 2 px of both observations."""
         cfg = self.config
         K = self.camera.K
         Kinv = np.linalg.inv(K)
         first: dict[int, tuple[int, np.ndarray]] = {}
         last: dict[int, tuple[int, np.ndarray]] = {}
         for f in tracker.frames:
-            if f.kf not in self.poses or f.kf not in train_kf:
+            if f.kf not in self.poses:
                 continue
             for t, p in zip(f.ids.tolist(), f.pts):
                 if t in self.points or t in tracker.rejected:
@@ -575,7 +543,7 @@ class WindowBundle:
         cfg = self.config
         free = (*PARAMS, *self.kind.names) if free is None else free
         w, h = self.camera.width, self.camera.height
-        self._place(tracker, depth_at, train_kf)
+        self._place(tracker, depth_at)
         frames_kf = [f.kf for f in tracker.frames]
         obs = self._in_front(tracker.observations(train_kf, cfg.min_obs), frames_kf)
         train_order = [k for k in frames_kf if k in train_kf]
@@ -595,9 +563,7 @@ class WindowBundle:
             solve_graph.push_back(graph)
             solve_graph.add(self.kind.prior(cal0, sig, radial=1e-6 if lens_held else 1e6))
         try:
-            self._behind = Cheirality(np.array([frames_kf[fi] for lst in obs.values() for fi, _ in lst], int),
-                                      np.array([t for t, lst in obs.items() for _ in lst], int))
-            result = _optimize(solve_graph, values, cfg.iterations, self.pause, self._behind)
+            result = _optimize(solve_graph, values, cfg.iterations, self.pause)
             result = self._k_steps(solve_graph, result)
         except RuntimeError as e:    # an indeterminate system (degenerate window): hold
             return self._failed(f"bundle adjustment failed: {str(e).splitlines()[0][:120]}")
@@ -661,8 +627,7 @@ class WindowBundle:
                 k_new = cal.retract(t * dk)
                 start = gtsam.Values(values)
                 start.update(KEY_K(0), k_new)
-                trial = _optimize(self._pinned(graph, k_new), start, cfg.k_inner_iterations, self.pause,
-                                  self._behind)
+                trial = _optimize(self._pinned(graph, k_new), start, cfg.k_inner_iterations, self.pause)
                 trial_cost = graph.error(trial)
                 if math.isfinite(trial_cost) and trial_cost < cost:
                     values, cost = trial, trial_cost
