@@ -100,7 +100,8 @@ def main() -> int:
         c, r, s = ev.candidate, ev.result, ev.sigma_px
         print(f"kf {i} {ev.ms_per_keyframe:.0f}ms/kf fx {100 * (c.fx / truth.fx - 1):+.2f}% "
               f"cx {c.cx - truth.cx:+.2f} cy {c.cy - truth.cy:+.2f} sig {100 * s['fx'] / c.fx:.2f}% "
-              f"{s['cx']:.2f} {s['cy']:.2f} lm {r.landmarks} obs {r.observations} kf {r.keyframes} rms {r.rms_px:.2f} var {r.variance_factor:.2f} "
+              f"{s['cx']:.2f} {s['cy']:.2f} lm {r.landmarks} n {r.observations} kfs {r.keyframes} "
+              f"rms {r.rms_px:.2f} var {r.variance_factor:.2f} "
               f"obs {''.join(k for k, v in ev.observed.items() if v)} "
               f"exc y{ev.excitation['yaw']:.1f}/p{ev.excitation['pitch']:.1f} "
               + (f"k1 {c.lens.coeffs[0] - lens.coeffs[0]:+.4f} k2 {c.lens.coeffs[1] - lens.coeffs[1]:+.4f} "

@@ -22,16 +22,24 @@ def seq():
     return generate("turns", frames=24, seed=3, width=W, height=H, nominal_error=0.1)
 
 
-@pytest.mark.parametrize("name", ["window", "bundle", "photometric"])
-def test_each_estimator_proposes_and_its_ab_prefers_the_truth(seq, name):
-    torch.manual_seed(0)
+def _calibrator(seq, name: str) -> OnlineCalibrator:
+    """A calibrator with estimator `name` fed the whole sequence: known depth, and the poses only where the
+    estimator takes them as given (photometric)."""
     cfg = CalibratorConfig(net_width=0, net_height=0, estimator=name, learn_online=False,
                            min_principal_point_fov_deg=0.0)
     cal = OnlineCalibrator(SelfCalModel(ModelConfig(width=160, height=64)), PinholeCamera.from_K(seq.K_nominal, W, H),
                            cfg)
-    for i in range(len(seq.images)):       # known depth; the poses only where the estimator takes them as given
+    for i in range(len(seq.images)):
         cal.add_frame(float(seq.stamps[i]), seq.images[i], depth=seq.depth[i],
                       T_world_cam=seq.poses[i] if name == "photometric" else None)
+    return cal
+
+
+@pytest.mark.parametrize("name", ["window", "bundle", "photometric"])
+def test_each_estimator_proposes_and_its_ab_prefers_the_truth(seq, name):
+    torch.manual_seed(0)
+    cal = _calibrator(seq, name)
+    cfg = cal.config
     assert cal.ready() and cal.estimator == name
     method: Estimator = cal.method
     with cal._lock:
@@ -54,12 +62,7 @@ def test_the_window_ab_is_not_decided_by_a_few_wild_observations(seq):
     few wild tracks on a held-out keyframe (a mover, a reflection, a track that jumped) must not outweigh the
     other keyframes' evidence. Before, the linear Huber tail let one 1000 px observation add 1000 / n to the mean:
     on real KITTI pixels through a turn the costs jumped 0.6 -> 10 -> 51 between rounds."""
-    cfg = CalibratorConfig(net_width=0, net_height=0, estimator="window", learn_online=False,
-                           min_principal_point_fov_deg=0.0)
-    cal = OnlineCalibrator(SelfCalModel(ModelConfig(width=160, height=64)), PinholeCamera.from_K(seq.K_nominal, W, H),
-                           cfg)
-    for i in range(len(seq.images)):
-        cal.add_frame(float(seq.stamps[i]), seq.images[i], depth=seq.depth[i])
+    cal = _calibrator(seq, "window")
     cal.run_round()
     window = cal.method.window
     truth = PinholeCamera.from_K(seq.K, W, H)

@@ -1,8 +1,11 @@
 """ConfidenceGate: each of its four rules can hold a candidate, every decision has a reason, confidence in [0, 1]."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
+from selfcal_ros.core.calib.config import CalibratorConfig
 from selfcal_ros.core.cameras.pinhole import PinholeCamera
 from selfcal_ros.core.gate import ConfidenceGate, GateConfig, observability
 
@@ -186,9 +189,7 @@ def test_a_candidate_far_outside_the_accepted_estimate_is_held_as_inconsistent()
         d = fresh.decide(jump, GOOD, TURN, lower_for(jump), observed=observed, sigma_px=sigma)
     assert d.code == HoldReason.INCONSISTENT and "15.0" in d.reason, d.reason
     # The node's parameter reaches the gate: with a 20-sigma limit (the parameter table's value) the jump is taken.
-    from selfcal_ros.core.calib.config import CalibratorConfig
     from selfcal_ros.params import load_params_yaml
-    from pathlib import Path
 
     table = load_params_yaml(str(Path(__file__).resolve().parents[1] / "launch_configs" / "default.yaml"))
     assert CalibratorConfig.from_params(table).gate.max_refine_sigmas == GateConfig().max_refine_sigmas

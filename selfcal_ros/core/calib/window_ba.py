@@ -739,10 +739,8 @@ class WindowBundle:
                                           cv2.SOLVEPNP_ITERATIVE)
             pc = (cv2.Rodrigues(rvec)[0] @ obj.T + tvec.reshape(3, 1)).T
             front = pc[:, 2] > 1e-6
-            r = np.linalg.norm(kind.project(pc[front], K) - img[front], axis=1)
-            r = np.minimum(r, cfg.outlier_px)     # an outlier costs what a point behind the camera costs
-            behind = int((~front).sum())          # scored as an outlier residual
+            r = np.full(len(pc), cfg.outlier_px)  # behind the camera, or beyond outlier_px: an outlier's cost
+            r[front] = np.minimum(np.linalg.norm(kind.project(pc[front], K) - img[front], axis=1), cfg.outlier_px)
             total += float(np.where(r <= h, 0.5 * r * r, h * (r - 0.5 * h)).sum())
-            total += behind * h * (cfg.outlier_px - 0.5 * h)
-            n += len(r) + behind
+            n += len(r)
         return total / n if n else math.nan
