@@ -18,7 +18,7 @@ import yaml
 
 from conftest import REPO, run_cli
 from selfcal_ros.core.calib.tracks import FrameTracks, WindowTracker
-from selfcal_ros.core.calib.window_ba import WindowBundle, WindowConfig
+from selfcal_ros.core.calib.window_ba import WindowBundle, WindowConfig, rotation_stats
 from selfcal_ros.core.cameras.pinhole import PinholeCamera
 from selfcal_ros.data.synthetic import generate
 
@@ -74,7 +74,8 @@ def test_exact_tracks_give_back_the_true_K_from_a_15_percent_wrong_start(turns):
     c = r.camera
     assert abs(c.fx / truth.fx - 1) < 0.003, c
     assert abs(c.cx - truth.cx) < 1.0 and abs(c.cy - truth.cy) < 1.0, c
-    assert r.rotation_range_deg["yaw"] > 5.0        # the turn is seen across the window
+    true_yaw = rotation_stats(list(seq.poses))[0]["yaw"]
+    assert true_yaw > 5.0 and abs(r.rotation_range_deg["yaw"] / true_yaw - 1) < 0.05, (r.rotation_range_deg, true_yaw)
     assert all(np.isfinite(v) and v > 0 for v in r.sigma.values())
 
 

@@ -78,19 +78,59 @@ class WindowResult:
     diverged: bool = False                   # not ok because the solve ran off (non-finite): nothing was adopted
 
 
+@dataclass(frozen=True)
+class Cheirality:
+    """Counts the observations whose landmark lies behind the camera that sees it.
+
+    Why: GTSAM's GeneralSFMFactor2 (the calibration a variable) catches its CheiralityException and scores such
+    an observation 0, with zero Jacobians. So LM can lower the cost by moving landmarks (or keyframes) until they
+    sit behind the cameras that see them, and a window folds over: on the real KITTI frames, with K held at the
+    truth, a round ended with every landmark behind the first seven keyframes."""
+    kf: np.ndarray       # (M,) keyframe of each observation
+    tid: np.ndarray      # (M,) its landmark
+
+    @property
+    def size(self) -> int:
+        return len(self.kf)
+
+    def __call__(self, values: gtsam.Values) -> int:
+        kfs, ki = np.unique(self.kf, return_inverse=True)
+        tids, ti = np.unique(self.tid, return_inverse=True)
+        T = np.array([values.atPose3(X(int(k))).matrix() for k in kfs])          # (K, 4, 4) T_world_cam
+        P = np.array([values.atPoint3(L(int(t))) for t in tids])                  # (N, 3)
+        z = np.einsum("mi,mi->m", T[ki, :3, 2], P[ti] - T[ki, :3, 3])            # depth in the camera
+        return int(np.count_nonzero(z <= 0.0))
+
+
 def _optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, iterations: int,
-              pause: Callable[[], None] | None = None) -> gtsam.Values:
+              pause: Callable[[], None] | None = None, behind: Cheirality | None = None) -> gtsam.Values:
     """GTSAM Levenberg-Marquardt, one iteration per call into C++, `pause()` before each. GTSAM holds the GIL
     inside a call (one iteration: 40-100 ms on a 60-keyframe window at 640x192), so a caller that must not starve
-    another thread (the node's image ingest) yields there. Same stopping rule as optimize(): GTSAM's own check."""
+    another thread (the node's image ingest) yields there. Same stopping rule as optimize(): GTSAM's own check.
+
+    behind: the region behind a camera is infeasible, and GTSAM does not see it (see Cheirality). An iteration
+    that puts more observations behind their cameras than the start had (plus 0.1 %, at least 3) is undone and LM
+    restarts there with 10x its damping, as for a step that raised the cost; after 6 such steps in a row it stops."""
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(iterations)
     opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
     err = opt.error()
-    while opt.iterations() < iterations:
+    limit = behind(values) + max(3, behind.size // 1000) if behind is not None else 0
+    done, refused = 0, 0
+    while done < iterations:
         if pause is not None:
             pause()
+        last = gtsam.Values(opt.values()) if behind is not None else None
         opt.iterate()
+        done += 1
+        if behind is not None and behind(opt.values()) > limit:
+            refused += 1
+            if refused > 6:
+                return last
+            params.setlambdaInitial(min(opt.lambda_() * 10.0, 1e10))
+            opt = gtsam.LevenbergMarquardtOptimizer(graph, last, params)
+            continue
+        refused = 0
         new = opt.error()
         if not math.isfinite(new) or gtsam.checkConvergence(params, err, new):
             break
@@ -237,6 +277,36 @@ def rotation_stats(poses: list[np.ndarray]) -> tuple[dict[str, float], dict[str,
     return dict(zip(names, map(float, rng))), dict(zip(names, map(float, rate)))
 
 
+def _ray_rotation(pa: np.ndarray, pb: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """R_b_a (3, 3): the rotation that best maps the rays of pixels pa (N, 2) onto those of pb (N, 2) (Kabsch,
+    twice, the second time without rays more than 3x the median angle off)."""
+    Kinv = np.linalg.inv(K)
+    ra = (Kinv @ np.c_[pa, np.ones(len(pa))].T).T
+    rb = (Kinv @ np.c_[pb, np.ones(len(pb))].T).T
+    ra /= np.linalg.norm(ra, axis=1, keepdims=True)
+    rb /= np.linalg.norm(rb, axis=1, keepdims=True)
+    keep = np.ones(len(pa), bool)
+    for _ in range(2):                    # rb = R ra, rays in the a and b camera frames
+        U, _s, Vt = np.linalg.svd(ra[keep].T @ rb[keep])
+        D = np.diag([1.0, 1.0, float(np.sign(np.linalg.det(Vt.T @ U.T)))])
+        R = Vt.T @ D @ U.T
+        err = np.linalg.norm(rb - ra @ R.T, axis=1)
+        keep = err <= 3.0 * max(float(np.median(err)), 1e-9)
+    return R
+
+
+def _pair_rotation(pa: np.ndarray, pb: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """R_b_a (3, 3) of two views from their shared pixels pa, pb (N, 2): the essential matrix's (RANSAC at 1 px,
+    against movers), or the ray fit when the pair barely moved or the essential matrix is degenerate."""
+    if np.median(np.linalg.norm(pb - pa, axis=1)) >= 0.5:
+        E, inl = cv2.findEssentialMat(pa, pb, K, cv2.RANSAC, 0.999, 1.0)
+        if E is not None and E.shape == (3, 3):
+            n, R, _t, _ = cv2.recoverPose(E, pa, pb, K, mask=inl)
+            if n >= 15:
+                return R
+    return _ray_rotation(pa, pb, K)
+
+
 @dataclass
 class WindowBundle:
     """The window's state between rounds: poses (keyframe -> T_world_cam (4, 4)), points (track -> (3,) world),
@@ -248,6 +318,9 @@ class WindowBundle:
     priors: dict[int, tuple[int, float]] = field(default_factory=dict)   # track -> (keyframe, learned z-depth)
     pause: Callable[[], None] | None = None    # called between solver iterations: lets a busier thread run
     kind: CalKind = field(default_factory=CalKind)   # the lens of the raw tracks (held), none by default
+    _behind: Cheirality | None = field(default=None, init=False, repr=False)   # the solve in progress
+    # (keyframe a, keyframe b) -> (fx, R_b_a at that focal) of consecutive keyframes (see `_pair_orientations`)
+    _pair_rot: dict[tuple[int, int], tuple[float, np.ndarray]] = field(default_factory=dict, init=False, repr=False)
 
     def reset(self, camera: PinholeCamera | None = None) -> None:
         if camera is not None:
@@ -255,9 +328,10 @@ class WindowBundle:
         self.poses.clear()
         self.points.clear()
         self.priors.clear()
+        self._pair_rot.clear()
 
     # -- initialisation of what the window has not seen yet ---------------------------------------------------
-    def _place(self, tracker: WindowTracker, depth_at: DepthAt) -> None:
+    def _place(self, tracker: WindowTracker, depth_at: DepthAt, train_kf: set[int]) -> None:
         """Poses for new keyframes, points for tracks that now have the parallax to be triangulated.
 
         Depth-free on purpose: a depth net that has never seen the vehicle's roads put PnP starts tens of degrees
@@ -287,7 +361,32 @@ class WindowBundle:
                     T = self._rotation_step(prev, f, K, tracker.rejected)
                 self.poses[f.kf] = T if T is not None else (np.eye(4) if prev is None else self.poses[prev.kf].copy())
             prev = f
-        self._triangulate(tracker, depth_at)
+        self._triangulate(tracker, depth_at, train_kf)
+        self._pair_orientations(tracker, K)
+
+    def _pair_orientations(self, tracker: WindowTracker, K: np.ndarray) -> None:
+        """R_b_a of each consecutive keyframe pair of the window, from the pair's tracks alone (cached until the focal
+        moves by 2 %). Why: the bundle's own orientations are not a measure of the rotation the window
+        saw. On a straight road, forward motion leaves yaw trading with sideways translation (and the focal):
+        on the shared real KITTI frames (a straight road; pairwise essential matrices at the true K chain to
+        < 0.6 deg) the bundle's yaw ranged over 3.6-6.5 deg, which freed K for the learned path."""
+        alive = {f.kf for f in tracker.frames}
+        for key in [k for k in self._pair_rot if k[0] not in alive or k[1] not in alive]:
+            del self._pair_rot[key]
+        for a, b in zip(tracker.frames, tracker.frames[1:]):
+            fx, _R = self._pair_rot.get((a.kf, b.kf), (math.nan, None))
+            if not abs(fx / K[0, 0] - 1.0) <= 0.02:     # new, or fitted at a focal since moved (angle ~ flow / f)
+                shared = self._shared(a, b, tracker.rejected)
+                self._pair_rot[(a.kf, b.kf)] = (K[0, 0], np.eye(3) if shared is None else _pair_rotation(*shared, K))
+
+    def _pair_chain(self, frames_kf: list[int]) -> list[np.ndarray]:
+        """The orientations (4, 4) T_world_cam, rotation only, that chaining the pair rotations gives."""
+        out = [np.eye(4)]
+        for a, b in zip(frames_kf, frames_kf[1:]):
+            T = out[-1].copy()
+            T[:3, :3] = T[:3, :3] @ self._pair_rot.get((a, b), (0.0, np.eye(3)))[1].T
+            out.append(T)
+        return out
 
     @staticmethod
     def _shared(a: FrameTracks, b: FrameTracks, rejected: set[int]) -> tuple[np.ndarray, np.ndarray] | None:
@@ -339,19 +438,7 @@ class WindowBundle:
         shared = self._shared(a, b, rejected)
         if shared is None:
             return None
-        pa, pb = shared
-        Kinv = np.linalg.inv(K)
-        ra = (Kinv @ np.c_[pa, np.ones(len(pa))].T).T
-        rb = (Kinv @ np.c_[pb, np.ones(len(pb))].T).T
-        ra /= np.linalg.norm(ra, axis=1, keepdims=True)
-        rb /= np.linalg.norm(rb, axis=1, keepdims=True)
-        keep = np.ones(len(pa), bool)
-        for _ in range(2):                    # rb = R ra, rays in the a and b camera frames
-            U, _s, Vt = np.linalg.svd(ra[keep].T @ rb[keep])
-            D = np.diag([1.0, 1.0, float(np.sign(np.linalg.det(Vt.T @ U.T)))])
-            R = Vt.T @ D @ U.T
-            err = np.linalg.norm(rb - ra @ R.T, axis=1)
-            keep = err <= 3.0 * max(float(np.median(err)), 1e-9)
+        R = _ray_rotation(*shared, K)
         Ta = self.poses[a.kf]
         before = [k for k in sorted(self.poses) if k < a.kf]
         step = np.linalg.inv(self.poses[before[-1]]) @ Ta if before else np.eye(4)
@@ -375,17 +462,18 @@ class WindowBundle:
         # (measured: a live node's first window started 1e-3 too small and every landmark failed the depth tests).
         return float(np.clip(np.median(d[ok] / z[ok]), 0.02, 5.0))
 
-    def _triangulate(self, tracker: WindowTracker, depth_at: DepthAt) -> None:
-        """Landmarks for the unplaced tracks whose rays, from their first posed observation to their latest, are at
-        least min_parallax_deg apart: linear triangulation over those two views, kept when in front of both and
-        within 2 px of both observations."""
+    def _triangulate(self, tracker: WindowTracker, depth_at: DepthAt, train_kf: set[int]) -> None:
+        """Landmarks for the unplaced tracks whose rays, from their first posed training observation to their
+        latest, are at least min_parallax_deg apart: linear triangulation over those two views, kept when in front
+        of both and within 2 px of both observations. Training keyframes only: a held-out keyframe's pose is never
+        solved, and a landmark triangulated from it starts wherever that pose's error puts it."""
         cfg = self.config
         K = self.camera.K
         Kinv = np.linalg.inv(K)
         first: dict[int, tuple[int, np.ndarray]] = {}
         last: dict[int, tuple[int, np.ndarray]] = {}
         for f in tracker.frames:
-            if f.kf not in self.poses:
+            if f.kf not in self.poses or f.kf not in train_kf:
                 continue
             for t, p in zip(f.ids.tolist(), f.pts):
                 if t in self.points or t in tracker.rejected:
@@ -543,7 +631,7 @@ class WindowBundle:
         cfg = self.config
         free = (*PARAMS, *self.kind.names) if free is None else free
         w, h = self.camera.width, self.camera.height
-        self._place(tracker, depth_at)
+        self._place(tracker, depth_at, train_kf)
         frames_kf = [f.kf for f in tracker.frames]
         obs = self._in_front(tracker.observations(train_kf, cfg.min_obs), frames_kf)
         train_order = [k for k in frames_kf if k in train_kf]
@@ -563,7 +651,9 @@ class WindowBundle:
             solve_graph.push_back(graph)
             solve_graph.add(self.kind.prior(cal0, sig, radial=1e-6 if lens_held else 1e6))
         try:
-            result = _optimize(solve_graph, values, cfg.iterations, self.pause)
+            self._behind = Cheirality(np.array([frames_kf[fi] for lst in obs.values() for fi, _ in lst], int),
+                                      np.array([t for t, lst in obs.items() for _ in lst], int))
+            result = _optimize(solve_graph, values, cfg.iterations, self.pause, self._behind)
             result = self._k_steps(solve_graph, result)
         except RuntimeError as e:    # an indeterminate system (degenerate window): hold
             return self._failed(f"bundle adjustment failed: {str(e).splitlines()[0][:120]}")
@@ -585,7 +675,11 @@ class WindowBundle:
         if self.pause is not None:
             self.pause()
         sigma, lens_cov = self._sigma(graph, result, var)
+        # The rotation the window observed: per axis, the smaller of the bundle's and the pair chain's
         rng, rate = rotation_stats([self.poses[k] for k in train_order])
+        rng_p, rate_p = rotation_stats(self._pair_chain(frames_kf))
+        rng = {k: min(v, rng_p[k]) for k, v in rng.items()}
+        rate = {k: min(v, rate_p[k]) for k, v in rate.items()}
         self.camera = camera
         return WindowResult(camera, sigma, rng, rate, len(train_order), len(obs), n, math.sqrt(sq / max(n, 1)), var,
                             lens=self.kind.lens, lens_cov=lens_cov)
@@ -627,7 +721,8 @@ class WindowBundle:
                 k_new = cal.retract(t * dk)
                 start = gtsam.Values(values)
                 start.update(KEY_K(0), k_new)
-                trial = _optimize(self._pinned(graph, k_new), start, cfg.k_inner_iterations, self.pause)
+                trial = _optimize(self._pinned(graph, k_new), start, cfg.k_inner_iterations, self.pause,
+                                  self._behind)
                 trial_cost = graph.error(trial)
                 if math.isfinite(trial_cost) and trial_cost < cost:
                     values, cost = trial, trial_cost
