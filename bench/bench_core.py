@@ -29,7 +29,7 @@ from selfcal_ros.core.losses import ssim  # noqa: E402
 from selfcal_ros.core.model import ModelConfig, SelfCalModel  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from measure import cpu_model  # noqa: E402
+from measure import cpu_model, results_header  # noqa: E402
 
 
 def timed(fn, reps: int, budget_s: float) -> list[float]:
@@ -188,7 +188,7 @@ def main() -> int:
     rows = bench_steps(args.reps, args.budget_s, gemm, args.quick)
     gemm_end = gemm_flops()
     info["load_average_end"] = os.getloadavg()
-    result = {"command": " ".join([Path(sys.executable).name, *sys.argv]), "machine": info,
+    result = {**results_header("bench/bench_core.py"), "machine": info,
               "gemm_gflops_per_s": {"start": round(gemm / 1e9, 2), "end": round(gemm_end / 1e9, 2)},
               "steps": rows, "kornia_vs_own": kornia_cmp, "wall_s": round(time.time() - t0, 1),
               "notes": "medians of up to --reps timed steps after one warm-up step (a step slower than budget/2 is timed once, "

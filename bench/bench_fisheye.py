@@ -37,6 +37,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from measure import results_header  # noqa: E402
+
 
 def _median_ms(fn, reps: int) -> float:
     fn()                                                    # warm-up
@@ -273,7 +276,7 @@ def main(argv: list[str] | None = None) -> int:
     models = ("pinhole", "ucm", "eucm", "ds")
     reps = 3 if args.quick else 7
     load0 = os.getloadavg()
-    out: dict = {"benchmark": "fisheye camera models vs pinhole",
+    out: dict = {**results_header("bench/bench_fisheye.py"), "benchmark": "fisheye camera models vs pinhole",
                  "command": " ".join([".venv/bin/python bench/bench_fisheye.py",
                                       *(argv if argv is not None else sys.argv[1:])]),
                  "size": args.size, "render_size": args.render_size,

@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from measure import bench_publisher, write_results  # noqa: E402
+from measure import bench_publisher, results_header, write_results  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -235,9 +235,8 @@ def main() -> int:
     out = Path(args.out)
     results = json.loads(out.read_text()) if out.exists() else {}
     parts = args.parts.split(",")
-    meta = {"command": " ".join([Path(sys.executable).name, *sys.argv]), "cpus": os.cpu_count(),
-            "loadavg_start": os.getloadavg(), "model": args.model or "bundled default",
-            "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())}
+    meta = {**results_header("bench/bench_node.py"), "cpus": os.cpu_count(), "loadavg_start": os.getloadavg(),
+            "model": args.model or "bundled default"}
     if "error" in parts:
         results["error_vs_time"] = {**meta, **bench_error(args.model, args.frames, [int(s) for s in args.seeds.split(",")],
                                                           [float(e) for e in args.errors.split(",")])}
@@ -257,6 +256,11 @@ def main() -> int:
                       runs=runs)
     if "rss" in parts:
         results["rss"] = {**meta, **bench_rss(args.model, args.rss_frames)}
+    # The file's commit (what report.py checks) only when every section was measured at the same one
+    results.pop("commit", None)
+    commits = {sec.get("commit") for sec in results.values() if isinstance(sec, dict)}
+    if len(commits) == 1 and None not in commits:
+        results = {"commit": commits.pop(), **results}
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=1))
     print(f"wrote {out}")

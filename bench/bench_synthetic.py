@@ -23,6 +23,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from measure import results_header  # noqa: E402
+
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -50,6 +53,7 @@ def main(argv: list[str] | None = None) -> int:
         cpu.append(time.process_time() - c)
     per_frame, cpu = np.asarray(per_frame), np.asarray(cpu)
     result = {
+        **results_header("bench/bench_synthetic.py"),
         "benchmark": "synthetic renderer, one core",
         "command": " ".join([".venv/bin/python bench/bench_synthetic.py",
                              *(argv if argv is not None else sys.argv[1:])]),

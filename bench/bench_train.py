@@ -23,7 +23,9 @@ import torch
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "bench"))
 
+from measure import results_header  # noqa: E402
 from selfcal_ros.core.model import ModelConfig, SelfCalModel  # noqa: E402
 from selfcal_ros.data.datasets import TripletDataset  # noqa: E402
 from selfcal_ros.train.ddp import init_distributed  # noqa: E402
@@ -98,7 +100,7 @@ def main() -> None:
     bundled = evaluate_bundled(args.eval_seeds, args.eval_frames)
     if bundled:
         print(bundled["table"])
-    result = {"command": command, "speed_command": speed_command,
+    result = {**results_header("bench/bench_train.py"), "command": command, "speed_command": speed_command,
               "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
                           "torch_threads": args.threads, "torch": torch.__version__,
                           "load_avg_at_end": os.getloadavg()},
