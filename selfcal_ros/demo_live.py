@@ -105,9 +105,10 @@ def run_live_demo(out: Path, frames: int = 80, seed: int = 0, nominal_error: flo
                     f"{diag.get('reason', '')[:110]}")
             if rounds != last_rounds:
                 last_rounds, last_change = rounds, time.monotonic()
-            # Done once the node has had its idle rounds after the stream ended (or has stopped running rounds).
+            # Done once the node has had its idle rounds after the stream ended (or has stopped running rounds:
+            # no new round in 60 s; a round over the whole 60-frame window took more than 20 s on 2 loaded cores).
             if rounds_at_end is not None and (rounds > rounds_at_end + idle_rounds
-                                              or (rounds > 0 and time.monotonic() - last_change > 20)):
+                                              or (rounds > 0 and time.monotonic() - last_change > 60)):
                 break
         else:
             log(f"      stopped at the {timeout:.0f} s limit")

@@ -94,3 +94,21 @@ def test_real_kitti_window_with_the_true_k_keeps_its_tracks():
     for t in set(behind.tid.tolist()):
         state.insert(L(t), gtsam.Point3(*est.bundle.points[t]))
     assert behind(state) <= 0.001 * behind.size, (behind(state), behind.size)
+
+
+def test_a_pair_without_shared_tracks_takes_the_bundles_rotation_in_the_chain():
+    """The window's rotation chains pairwise rotations; a pair that shares no tracks (the tracker restarted) takes
+    the bundle's relative rotation, so a gap cannot cut a turn out of the window's rotation."""
+    from selfcal_ros.core.calib.window_ba import WindowBundle, rotation_stats
+
+    def yaw(deg: float) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, :3] = cv2.Rodrigues(np.array([0.0, np.radians(deg), 0.0]))[0]
+        return T
+
+    ba = WindowBundle(PinholeCamera(640, 192, 400, 400, 320, 96))
+    ba.poses.update({0: yaw(0.0), 1: yaw(4.0), 2: yaw(10.0)})
+    ba._pair_rot[(0, 1)] = (400.0, yaw(3.0)[:3, :3].T)     # R_b_a of a 3 deg yaw from the pair's own tracks
+    ba._pair_rot[(1, 2)] = (400.0, None)                   # no shared tracks: the bundle's 6 deg
+    rng = rotation_stats(ba._pair_chain([0, 1, 2]))[0]
+    assert rng["yaw"] == pytest.approx(9.0, abs=1e-6), rng

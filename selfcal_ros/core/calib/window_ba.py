@@ -377,14 +377,19 @@ class WindowBundle:
             fx, _R = self._pair_rot.get((a.kf, b.kf), (math.nan, None))
             if not abs(fx / K[0, 0] - 1.0) <= 0.02:     # new, or fitted at a focal since moved (angle ~ flow / f)
                 shared = self._shared(a, b, tracker.rejected)
-                self._pair_rot[(a.kf, b.kf)] = (K[0, 0], np.eye(3) if shared is None else _pair_rotation(*shared, K))
+                self._pair_rot[(a.kf, b.kf)] = (K[0, 0], None if shared is None else _pair_rotation(*shared, K))
 
     def _pair_chain(self, frames_kf: list[int]) -> list[np.ndarray]:
-        """The orientations (4, 4) T_world_cam, rotation only, that chaining the pair rotations gives."""
+        """The orientations (4, 4) T_world_cam, rotation only, that chaining the pair rotations gives. A pair that
+        shares too few tracks (a gap: the tracker restarted) takes the bundle's relative rotation: a gap must not
+        cut a turn's rotation out of the window's."""
         out = [np.eye(4)]
         for a, b in zip(frames_kf, frames_kf[1:]):
+            R = self._pair_rot.get((a, b), (0.0, None))[1]
+            if R is None:
+                R = self.poses[b][:3, :3].T @ self.poses[a][:3, :3] if a in self.poses and b in self.poses else np.eye(3)
             T = out[-1].copy()
-            T[:3, :3] = T[:3, :3] @ self._pair_rot.get((a, b), (0.0, np.eye(3)))[1].T
+            T[:3, :3] = T[:3, :3] @ R.T
             out.append(T)
         return out
 
