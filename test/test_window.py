@@ -256,7 +256,7 @@ def test_replay_corner_at_kitti_size_recalibrates_the_focal_and_cx_and_holds_cy(
     10 % wrong nominal (fx +10 %, cx -12.2 px, cy +3.5 px). The turn observes the focal and cx; with 1-3 deg of
     pitch cy is not observed and keeps the nominal's value (the cross-axis rule is off: with movers and noise it
     made cy worse than the nominal on two of three seeds, bench/NOTES.md session 7). Measured (session 6, cy then
-    free): fx -0.54 %, cx -2.59 px, 5 accepts, 55 s (bench/results/starts_corner.json has four other starts)."""
+    free): fx -0.54 %, cx -2.59 px, 5 accepts, 55 s (bench/results/history/starts_corner.json has four other starts)."""
     r = replays["corner"]
     e = r["error"]
     assert abs(e["fx_pct"]) < 1.0 and abs(e["cx_px"]) < 3.0, r["final"]
