@@ -11,7 +11,9 @@ either if it dies and measures the executor's lag. RELIABILITY.md has the fault 
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
 from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -173,24 +175,58 @@ def _parse_cli(argv: list[str]) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
+class _CtrlCDeferred:
+    """The SIGINT handler while ROS, the node and its executor are set up: it only notes a Ctrl-C, and `release()`
+    then installs rclpy's handlers and raises it. Why: the node publishes a resumed K before its executor exists,
+    and a Ctrl-C then shut the context down under MultiThreadedExecutor.__init__ (rclpy's handler) or raised inside
+    it, leaving it half-built (its __del__ prints a traceback at exit). rclpy.init installs no handler
+    (`_init_ros`); rclpy's, installed at release, chain to this one, which from then on raises as Python's default
+    handler does. A signal mask cannot do this: threads started at import would still take the signal."""
+
+    def __init__(self) -> None:
+        self.setting_up = True
+        self.pending = False
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGINT, self)
+
+    def __call__(self, signum: int, frame: object) -> None:
+        if self.setting_up:
+            self.pending = True
+            return
+        raise KeyboardInterrupt
+
+    def release(self) -> None:
+        from rclpy.signals import SignalHandlerOptions, install_signal_handlers
+
+        install_signal_handlers(SignalHandlerOptions.ALL)
+        self.setting_up = False
+        if self.pending:
+            raise KeyboardInterrupt
+
+
+def _init_ros(argv: list[str]) -> argparse.Namespace:
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+
+    check_params_files(argv)
+    args = _parse_cli(rclpy.utilities.remove_ros_args(argv)[1:])
+    try:
+        rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)  # installed later: _CtrlCDeferred
+    except RuntimeError as e:  # rcl's RCLInvalidROSArgsError and kin: malformed --ros-args
+        raise UserError(str(e).splitlines()[0]) from None
+    return args
+
+
 def main(argv: list[str] | None = None) -> int:
     import rclpy
     from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 
     argv = sys.argv if argv is None else argv
-    try:
-        check_params_files(argv)
-        args = _parse_cli(rclpy.utilities.remove_ros_args(argv)[1:])
-        rclpy.init(args=argv)
-    except UserError as e:
-        print(f"recalibrator: error: {e}", file=sys.stderr)
-        return 2
-    except RuntimeError as e:  # rcl's RCLInvalidROSArgsError and kin: malformed --ros-args
-        print(f"recalibrator: error: {str(e).splitlines()[0]}", file=sys.stderr)
-        return 2
-    node = None
+    node = executor = None
     code = 0
+    ctrl_c = _CtrlCDeferred()
     try:
+        args = _init_ros(argv)
         node = RecalibratorNode(NODE_NAME)
         for name, value in node.params.items():
             node.get_logger().info(f"{name}: {value!r}")
@@ -199,6 +235,8 @@ def main(argv: list[str] | None = None) -> int:
             # Two threads: services wait for a running round to end without blocking the image callbacks.
             executor = MultiThreadedExecutor(num_threads=2)
             executor.add_node(node)
+        ctrl_c.release()
+        if executor is not None:
             executor.spin()
     except UserError as e:
         print(f"recalibrator: error: {e}", file=sys.stderr)

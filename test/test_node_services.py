@@ -33,9 +33,24 @@ def tiny_model(tmp_path_factory) -> Path:
     return path
 
 
+# The node's main, with a Ctrl-C sent to itself while its executor is being built (the CI race of stop 31).
+CTRL_C_IN_EXECUTOR_INIT = """
+import os, signal, sys, time
+from rclpy import executors
+from selfcal_ros.node import main
+built = executors.MultiThreadedExecutor.__init__
+def init(self, *args, **kwargs):
+    os.kill(os.getpid(), signal.SIGINT)
+    time.sleep(1.0)
+    built(self, *args, **kwargs)
+executors.MultiThreadedExecutor.__init__ = init
+sys.exit(main(["recalibrator", *sys.argv[1:]]))
+"""
+
+
 class Node:
-    def __init__(self, env: dict, calib: Path, model: Path, *params: str) -> None:
-        args = [str(BIN / "recalibrator"), "--ros-args", "--params-file", str(REPO / "launch_configs" / "default.yaml"),
+    def __init__(self, env: dict, calib: Path, model: Path, *params: str, command: list[str] | None = None) -> None:
+        args = [*(command or [str(BIN / "recalibrator")]), "--ros-args", "--params-file", str(REPO / "launch_configs" / "default.yaml"),
                 "-p", "device:=cpu", "-p", f"calibration_file:={calib}", "-p", f"model_path:={model}",
                 "-p", "net_width:=64", "-p", "net_height:=32", *[x for p in params for x in ("-p", p)]]
         self.proc = subprocess.Popen(args, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -118,6 +133,14 @@ def test_restart_resumes_saved_k_and_set_camera_info_replaces_reference(ros_env,
     finally:
         node.stop()
         listener.stop()
+
+
+def test_ctrl_c_while_the_executor_is_built_ends_cleanly(ros_env, tmp_path, tiny_model):
+    node = Node(ros_env, tmp_path / "cal.yaml", tiny_model, command=[sys.executable, "-c", CTRL_C_IN_EXECUTOR_INIT])
+    out, _ = node.proc.communicate(timeout=120)          # the deferred Ctrl-C ends it: nobody else signals
+    assert "calibration file" in out                     # start() ran to its end before the signal was taken
+    assert node.proc.returncode == 0, out
+    assert "Traceback" not in out and "Exception ignored" not in out, out
 
 
 def test_refine_distortion_resumes_the_learned_D_and_a_nominal_D_does_not_replace_it(ros_env, tmp_path,
