@@ -24,7 +24,7 @@ import yaml
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "bench"))
-from freshness import status  # noqa: E402
+from freshness import result_status, status  # noqa: E402
 from measure import write_results  # noqa: E402
 
 TABLE = REPO / "bench" / "reliability_table.yaml"
@@ -100,7 +100,8 @@ def _result(row: dict, names: list[str], outcomes: dict[str, str], load_goals: d
     return verdict
 
 
-FRESH = {"current": "current (selfcal_ros/ unchanged since)", "stale": "stale (selfcal_ros/ changed since)",
+FRESH = {"current": "current (the selfcal_ros/ code it ran is unchanged since)",
+         "stale": "stale (the selfcal_ros/ code it ran changed since)",
          "unknown": "unknown here (this clone lacks that commit)"}
 
 
@@ -141,7 +142,7 @@ LOAD = REPO / "bench" / "results" / "load.json"
 
 def load_section(d: dict) -> str:
     """The Load section's run line and table from bench/results/load.json (bench/bench_load.py)."""
-    fresh = FRESH[status(d.get("commit"))[0]]
+    fresh = FRESH[result_status(d)[0]]
     sent, got = d["sent"], d["received"]
     peaks = ", ".join(f"{x:.0f}" for x in d.get("rss_window_peaks_mb", []))
     goals = d.get("goals", {})

@@ -156,22 +156,22 @@ def test_budget_stops_handing_out_time() -> None:
 
 def test_benchmarks_md_shows_no_stale_result_as_current() -> None:
     """Every bench/results/*.json has a freshness line in BENCHMARKS.md, and a line that says `current` is
-    current: git shows no change to selfcal_ros/ since the commit it was measured at (bench/freshness.py).
-    Regenerate with `python bench/report.py` after a code change; a stale result is then marked stale."""
+    current: git shows no change, since the commit it was measured at, to the selfcal_ros/ files its bench runs
+    (bench/freshness.py). Regenerate with `python bench/report.py` after a code change."""
     import re
 
-    from freshness import MARK, status
+    from freshness import MARK, result_status
 
     lines = [line for line in (REPO / "BENCHMARKS.md").read_text().splitlines() if line.startswith(MARK)]
     sources = {m.group(1) for line in lines if (m := re.search(r"\(`(bench/results/[^`]+)`\)", line))}
     assert sources >= {f"bench/results/{p.name}" for p in (REPO / "bench" / "results").glob("*.json")}, sources
     for line in lines:
-        if not line.endswith("current (selfcal_ros/ unchanged since)"):
+        if ": current (" not in line:
             continue
-        commit = re.search(r"at `([0-9a-f]{7,40})`", line)
-        assert commit, line
-        state, changed = status(commit.group(1))
-        assert state in ("current", "unknown"), f"{line}: {changed} file(s) of selfcal_ros/ changed since"
+        source = re.search(r"\(`(bench/results/[^`]+)`\)", line)
+        assert source, line
+        state, changed = result_status(json.loads((REPO / source.group(1)).read_text()))
+        assert state in ("current", "unknown"), f"{line}: {changed} file(s) it runs changed since"
 
 
 def test_freshness_tells_current_from_stale() -> None:
@@ -185,6 +185,27 @@ def test_freshness_tells_current_from_stale() -> None:
     assert status(first) == ("stale", status(first)[1]) and status(first)[1] > 0
     assert status(None) == ("stale", -1) and status("0" * 40)[0] == "unknown"
     assert "**stale**" in mark("x.json", {}) and mark("x.json", {"commit": head}).endswith("unchanged since)")
+
+
+def test_freshness_counts_only_the_code_a_bench_runs() -> None:
+    """The window bench replays through `selfcal` (cli.py and every command, by their imports); the node bench
+    starts `recalibrator`. 40e0a60 changed node.py alone: stale for the node bench and for the whole tree, not for
+    the window bench."""
+    from freshness import code_of, depends_on, script_of, status
+
+    window = depends_on(REPO / "bench" / "bench_window.py")
+    node = depends_on(REPO / "bench" / "bench_node.py")
+    assert {"selfcal_ros/cli.py", "selfcal_ros/commands/replay.py", "selfcal_ros/core/calib/window_ba.py",
+            "selfcal_ros/core/__init__.py"} <= window
+    assert "selfcal_ros/node.py" not in window and "selfcal_ros/node.py" in node
+    assert any(f.startswith("selfcal_ros/assets/") for f in window)          # the bundled model
+    doc = {"commit": "60694b9", "command": "python bench/bench_window.py --seeds 0"}
+    assert script_of(doc) == REPO / "bench" / "bench_window.py" and code_of(doc) == window
+    assert code_of({"command": "python bench/reliability.py --junit x.xml"}) is None     # the suite: all of it
+    assert code_of({"command": "python -c pass"}) is None
+    assert status("60694b9", files=window, until="40e0a60") == ("current", 0)
+    assert status("60694b9", files=node, until="40e0a60") == ("stale", 1)
+    assert status("60694b9", until="40e0a60") == ("stale", 1)
 
 
 def test_reliability_md_is_the_rendering_of_its_table_and_the_recorded_run() -> None:
