@@ -98,7 +98,9 @@ def test_real_kitti_window_with_the_true_k_keeps_its_tracks():
 
 def test_a_pair_without_shared_tracks_takes_the_bundles_rotation_in_the_chain():
     """The window's rotation chains pairwise rotations; a pair that shares no tracks (the tracker restarted) takes
-    the bundle's relative rotation, so a gap cannot cut a turn out of the window's rotation."""
+    the bundle's relative rotation, so a gap cannot cut a turn out of the window's rotation. Keyframes 0 and 1
+    share 80 exact tracks of a 3 deg yaw; keyframe 2's tracks are all new."""
+    from selfcal_ros.core.calib.tracks import FrameTracks, WindowTracker
     from selfcal_ros.core.calib.window_ba import WindowBundle, rotation_stats
 
     def yaw(deg: float) -> np.ndarray:
@@ -106,9 +108,25 @@ def test_a_pair_without_shared_tracks_takes_the_bundles_rotation_in_the_chain():
         T[:3, :3] = cv2.Rodrigues(np.array([0.0, np.radians(deg), 0.0]))[0]
         return T
 
-    ba = WindowBundle(PinholeCamera(640, 192, 400, 400, 320, 96))
-    ba.poses.update({0: yaw(0.0), 1: yaw(4.0), 2: yaw(10.0)})
-    ba._pair_rot[(0, 1)] = (400.0, yaw(3.0)[:3, :3].T)     # R_b_a of a 3 deg yaw from the pair's own tracks
-    ba._pair_rot[(1, 2)] = (400.0, None)                   # no shared tracks: the bundle's 6 deg
-    rng = rotation_stats(ba._pair_chain([0, 1, 2]))[0]
-    assert rng["yaw"] == pytest.approx(9.0, abs=1e-6), rng
+    cam = PinholeCamera(640, 192, 400, 400, 320, 96)
+    K = cam.K
+    rng = np.random.default_rng(0)
+    world = np.column_stack([rng.uniform(-6, 6, 80), rng.uniform(-1.5, 1.5, 80), rng.uniform(8, 30, 80)])
+
+    def seen_from(T_world_cam: np.ndarray) -> np.ndarray:
+        p = (world - T_world_cam[:3, 3]) @ T_world_cam[:3, :3]          # camera frame
+        return (p[:, :2] / p[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]).astype(np.float32)
+
+    T1 = yaw(3.0)
+    T1[:3, 3] = [0.0, 0.0, 0.5]
+    ids = np.arange(80, dtype=np.int64)
+    tracker = WindowTracker()
+    tracker.frames = [FrameTracks(0, 0.0, ids, seen_from(np.eye(4))), FrameTracks(1, 0.1, ids, seen_from(T1)),
+                      FrameTracks(2, 0.2, ids + 1000, seen_from(T1))]
+    ba = WindowBundle(cam)
+    ba.poses.update({0: yaw(0.0), 1: yaw(4.0), 2: yaw(10.0)})        # the bundle's: 4 then 6 deg
+    ba._pair_orientations(tracker, K)
+    stats = rotation_stats(ba._pair_chain([0, 1, 2]))[0]
+    # 3 from the tracks (the essential matrix of a 0.5 m forward step reads 3.09 even on exact pixels) + 6 from
+    # the bundle; a gap cutting the turn would give 3, the bundle alone 10
+    assert stats["yaw"] == pytest.approx(9.0, abs=0.15), stats
