@@ -3,7 +3,7 @@ result taken from one run of its tests (`bench/results/reliability.json`), insid
 `bench/reliability_template.md`.
 
     python bench/reliability.py --run     # run the table's test files (pytest, junit XML), record, render
-    python bench/reliability.py --junit suite.xml --command "..."   # record from a suite run instead
+    python bench/reliability.py --junit suite.xml --command "..." [--commit C]   # record from a suite run instead
     python bench/reliability.py           # render from the recorded run only
 
 A row passes when every test it names passed (all parametrised cases); a row whose test failed or did not run
@@ -179,6 +179,7 @@ def main() -> int:
     ap.add_argument("--junit", metavar="XML", help="record the outcomes of an existing pytest --junitxml run "
                     "(e.g. the whole suite's) instead of running; --command says what ran")
     ap.add_argument("--command", default="", help="with --junit: the pytest command that wrote it")
+    ap.add_argument("--commit", default="", help="with --junit: the commit that run was at (default: HEAD)")
     a = ap.parse_args()
     sections = table()
     files = test_files(sections)
@@ -187,6 +188,11 @@ def main() -> int:
         outcomes = {k: v for k, v in outcomes.items() if k.split("::")[0] in files}
         write_results(RESULTS, "bench/reliability.py", files=files, outcomes=outcomes,
                       **({"pytest": a.command} if a.junit else {}))
+        if a.junit and a.commit:
+            doc = json.loads(RESULTS.read_text())
+            doc["commit"] = subprocess.run(["git", "rev-parse", a.commit], cwd=REPO, capture_output=True, text=True,
+                                           check=True).stdout.strip()
+            RESULTS.write_text(json.dumps(doc, indent=1) + "\n")
     OUT.write_text(render(sections, json.loads(RESULTS.read_text())))
     print(f"wrote {OUT}")
     return 0
