@@ -3,8 +3,9 @@
 A results JSON records its commit (`commit`, or compare.json's `meta.git`) and its command. The code a result
 depends on is the set of selfcal_ros/ files its bench script runs (`depends_on`: the static import closure, with the
 processes it starts), or the whole of selfcal_ros/ when that cannot be told (no bench script in the command, or the
-test suite's record). A result is current when git shows no change to those files between its commit and HEAD,
-stale when there is one or when it records no commit, and unknown when this clone lacks that commit (shallow).
+test suite's record), documents (*.md) aside. A result is current when git shows no change to those files between
+its commit and HEAD, stale when there is one or when it records no commit, and unknown when this clone lacks that
+commit (shallow).
 """
 from __future__ import annotations
 
@@ -88,7 +89,7 @@ def _imports(path: Path, repo: Path) -> set[Path]:
 def depends_on(script: Path, repo: Path = REPO) -> set[str]:
     """The selfcal_ros/ files (repo-relative) a bench script runs: the static import closure of the script, of the
     bench modules it imports, and of the entry points it starts as processes, plus every non-Python file of
-    selfcal_ros/ (the bundled model, the shipped lists)."""
+    selfcal_ros/ (the bundled model, the shipped lists) but its documents (*.md)."""
     todo, seen = [script], set()
     while todo:
         path = todo.pop()
@@ -104,7 +105,7 @@ def depends_on(script: Path, repo: Path = REPO) -> set[str]:
             todo += sorted((repo / DYNAMIC[rel]).glob("*.py"))
     code = {p.relative_to(repo).as_posix() for p in seen if p.is_relative_to(repo / CODE)}
     data = {p.relative_to(repo).as_posix() for p in (repo / CODE).rglob("*")
-            if p.is_file() and p.suffix not in (".py", ".pyc") and "__pycache__" not in p.parts}
+            if p.is_file() and p.suffix not in (".py", ".pyc", ".md") and "__pycache__" not in p.parts}
     return code | data
 
 
@@ -119,7 +120,7 @@ def code_of(doc: Any, repo: Path = REPO) -> set[str] | None:
 def status(commit: str | None, repo: Path = REPO, files: set[str] | None = None,
            until: str = "HEAD") -> tuple[str, int]:
     """("current" | "stale" | "unknown", files changed from `commit` to `until` (-1 when not known)), counting the
-    files of selfcal_ros/ in `files` (None: all of them)."""
+    files of selfcal_ros/ in `files` (None: all of them), documents (*.md) aside."""
     if not commit:
         return "stale", -1
     known = subprocess.run(["git", "cat-file", "-e", f"{commit}^{{commit}}"], cwd=repo, capture_output=True)
@@ -127,7 +128,7 @@ def status(commit: str | None, repo: Path = REPO, files: set[str] | None = None,
         return "unknown", -1
     diff = subprocess.run(["git", "diff", "--name-only", commit, until, "--", CODE], cwd=repo,
                           capture_output=True, text=True)
-    changed = {line.strip() for line in diff.stdout.splitlines() if line.strip()}
+    changed = {line.strip() for line in diff.stdout.splitlines() if line.strip() and not line.strip().endswith(".md")}
     if files is not None:
         changed &= files
     return ("current" if not changed else "stale"), len(changed)
