@@ -190,7 +190,7 @@ def test_freshness_tells_current_from_stale() -> None:
 def test_freshness_counts_only_the_code_a_bench_runs() -> None:
     """The window bench replays through `selfcal` (cli.py and every command, by their imports); the node bench
     starts `recalibrator`. 40e0a60 changed node.py alone: stale for the node bench and for the whole tree, not for
-    the window bench."""
+    the window bench. dbe1aeb changed only MODEL.md there: nothing is stale."""
     from freshness import code_of, depends_on, script_of, status
 
     window = depends_on(REPO / "bench" / "bench_window.py")
@@ -206,6 +206,7 @@ def test_freshness_counts_only_the_code_a_bench_runs() -> None:
     assert status("60694b9", files=window, until="40e0a60") == ("current", 0)
     assert status("60694b9", files=node, until="40e0a60") == ("stale", 1)
     assert status("60694b9", until="40e0a60") == ("stale", 1)
+    assert status("b1257ca", until="dbe1aeb") == ("current", 0)    # it changed a document of selfcal_ros/ only
 
 
 def test_reliability_md_is_the_rendering_of_its_table_and_the_recorded_run() -> None:
