@@ -113,7 +113,6 @@ def drive(params: dict, seq, gt_depth: bool, gt_pose: bool, pnp: bool = True, lo
     pnp=False: no PnP start for the per-triplet poses (the pose net's motion instead)."""
     from unittest import mock
 
-    from selfcal_ros.core.calibrator import OnlineCalibrator
     from selfcal_ros.core.cameras.registry import camera_from_info
     from selfcal_ros.loading import calibrator_from_params
 
@@ -122,7 +121,7 @@ def drive(params: dict, seq, gt_depth: bool, gt_pose: bool, pnp: bool = True, lo
     nominal = camera_from_info(seq.camera_info(nominal=True), model)   # what the bag's equidistant info gives
     cal = calibrator_from_params(params, nominal, loaded=loaded)
     accepted, t0 = 0, time.perf_counter()
-    patch = mock.patch.object(OnlineCalibrator, "_pnp_motion", staticmethod(lambda t, solve: None)) if not pnp \
+    patch = mock.patch("selfcal_ros.core.calib.nets._pnp_motion", lambda t, solve: None) if not pnp \
         else contextlib.nullcontext()
     with patch:
         for i in range(len(seq.images)):
