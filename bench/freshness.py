@@ -12,6 +12,7 @@ from __future__ import annotations
 import ast
 import re
 import subprocess
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -86,7 +87,8 @@ def _imports(path: Path, repo: Path) -> set[Path]:
     return found
 
 
-def depends_on(script: Path, repo: Path = REPO) -> set[str]:
+@lru_cache(maxsize=None)     # one parse of the closure per bench script: report.py marks every result
+def depends_on(script: Path, repo: Path = REPO) -> frozenset[str]:
     """The selfcal_ros/ files (repo-relative) a bench script runs: the static import closure of the script, of the
     bench modules it imports, and of the entry points it starts as processes, plus every non-Python file of
     selfcal_ros/ (the bundled model, the shipped lists) but its documents (*.md)."""
@@ -106,10 +108,10 @@ def depends_on(script: Path, repo: Path = REPO) -> set[str]:
     code = {p.relative_to(repo).as_posix() for p in seen if p.is_relative_to(repo / CODE)}
     data = {p.relative_to(repo).as_posix() for p in (repo / CODE).rglob("*")
             if p.is_file() and p.suffix not in (".py", ".pyc", ".md") and "__pycache__" not in p.parts}
-    return code | data
+    return frozenset(code | data)
 
 
-def code_of(doc: Any, repo: Path = REPO) -> set[str] | None:
+def code_of(doc: Any, repo: Path = REPO) -> frozenset[str] | None:
     """The selfcal_ros/ files a result depends on, or None for all of selfcal_ros/."""
     script = script_of(doc, repo)
     if script is None or script.name in WHOLE_TREE:
@@ -117,7 +119,7 @@ def code_of(doc: Any, repo: Path = REPO) -> set[str] | None:
     return depends_on(script, repo)
 
 
-def status(commit: str | None, repo: Path = REPO, files: set[str] | None = None,
+def status(commit: str | None, repo: Path = REPO, files: frozenset[str] | None = None,
            until: str = "HEAD") -> tuple[str, int]:
     """("current" | "stale" | "unknown", files changed from `commit` to `until` (-1 when not known)), counting the
     files of selfcal_ros/ in `files` (None: all of them), documents (*.md) aside."""

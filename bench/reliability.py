@@ -186,13 +186,12 @@ def main() -> int:
     if a.run or a.junit:
         outcomes = run_tests(files) if a.run else parse_junit(Path(a.junit))
         outcomes = {k: v for k, v in outcomes.items() if k.split("::")[0] in files}
+        run_at = {}
+        if a.junit and a.commit:      # the header's commit is HEAD's; the run may have been at an earlier one
+            run_at["commit"] = subprocess.run(["git", "rev-parse", a.commit], cwd=REPO, capture_output=True,
+                                              text=True, check=True).stdout.strip()
         write_results(RESULTS, "bench/reliability.py", files=files, outcomes=outcomes,
-                      **({"pytest": a.command} if a.junit else {}))
-        if a.junit and a.commit:
-            doc = json.loads(RESULTS.read_text())
-            doc["commit"] = subprocess.run(["git", "rev-parse", a.commit], cwd=REPO, capture_output=True, text=True,
-                                           check=True).stdout.strip()
-            RESULTS.write_text(json.dumps(doc, indent=1) + "\n")
+                      **({"pytest": a.command} if a.junit else {}), **run_at)
     OUT.write_text(render(sections, json.loads(RESULTS.read_text())))
     print(f"wrote {OUT}")
     return 0
