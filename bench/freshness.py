@@ -87,6 +87,11 @@ def _imports(path: Path, repo: Path) -> set[Path]:
     return found
 
 
+def _is_doc(name: str) -> bool:
+    """A document of selfcal_ros/ (MODEL.md): no result depends on it."""
+    return name.endswith(".md")
+
+
 @lru_cache(maxsize=None)     # one parse of the closure per bench script: report.py marks every result
 def depends_on(script: Path, repo: Path = REPO) -> frozenset[str]:
     """The selfcal_ros/ files (repo-relative) a bench script runs: the static import closure of the script, of the
@@ -107,7 +112,7 @@ def depends_on(script: Path, repo: Path = REPO) -> frozenset[str]:
             todo += sorted((repo / DYNAMIC[rel]).glob("*.py"))
     code = {p.relative_to(repo).as_posix() for p in seen if p.is_relative_to(repo / CODE)}
     data = {p.relative_to(repo).as_posix() for p in (repo / CODE).rglob("*")
-            if p.is_file() and p.suffix not in (".py", ".pyc", ".md") and "__pycache__" not in p.parts}
+            if p.is_file() and p.suffix not in (".py", ".pyc") and not _is_doc(p.name) and "__pycache__" not in p.parts}
     return frozenset(code | data)
 
 
@@ -130,7 +135,7 @@ def status(commit: str | None, repo: Path = REPO, files: frozenset[str] | None =
         return "unknown", -1
     diff = subprocess.run(["git", "diff", "--name-only", commit, until, "--", CODE], cwd=repo,
                           capture_output=True, text=True)
-    changed = {line.strip() for line in diff.stdout.splitlines() if line.strip() and not line.strip().endswith(".md")}
+    changed = {line.strip() for line in diff.stdout.splitlines() if line.strip() and not _is_doc(line.strip())}
     if files is not None:
         changed &= files
     return ("current" if not changed else "stale"), len(changed)

@@ -51,7 +51,8 @@ sys.exit(main(["recalibrator", *sys.argv[1:]]))
 class Node:
     def __init__(self, env: dict, calib: Path, model: Path, *params: str, command: list[str] | None = None) -> None:
         args = [*(command or [str(BIN / "recalibrator")]),
-                "--ros-args", "--params-file", str(REPO / "launch_configs" / "default.yaml"), "-p", "device:=cpu", "-p", f"calibration_file:={calib}", "-p", f"model_path:={model}",
+                "--ros-args", "--params-file", str(REPO / "launch_configs" / "default.yaml"), "-p", "device:=cpu",
+                "-p", f"calibration_file:={calib}", "-p", f"model_path:={model}",
                 "-p", "net_width:=64", "-p", "net_height:=32", *[x for p in params for x in ("-p", p)]]
         self.proc = subprocess.Popen(args, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
