@@ -79,6 +79,28 @@ def test_exact_tracks_give_back_the_true_K_from_a_15_percent_wrong_start(turns):
     assert all(np.isfinite(v) and v > 0 for v in r.sigma.values())
 
 
+def test_exact_tracks_over_a_corner_converge_in_one_round_from_a_10_percent_low_start():
+    """A badly scaled window (pixels, metres, and priors of 1e-4..1e-3 on the anchor, skew and aspect) must not
+    stall its solver. With GTSAM's default damping (lambda times the identity) the multifrontal Cholesky of this
+    98 deg corner at 1242x375 was indeterminate below lambda 1e5, each LM iteration ended without a step, and the
+    round stopped at fx -3.58 % on exact tracks. Damping scaled by the Hessian's diagonal reaches the truth."""
+    seq = generate("corner", 51, 7, 1242, 375)
+    K = seq.K
+    start = PinholeCamera(1242, 375, 0.9 * K[0, 0], 0.9 * K[1, 1], K[0, 2] + 12, K[1, 2] - 3.5)
+    tr = _exact_tracks(seq, 0.0, np.random.default_rng(0))
+
+    def depth_at(kf: int, pts: np.ndarray) -> np.ndarray:
+        u = np.clip(np.round(pts[:, 0]).astype(int), 0, 1241)
+        v = np.clip(np.round(pts[:, 1]).astype(int), 0, 374)
+        return 1.3 * seq.depth[kf][v, u]
+
+    r = WindowBundle(start, WindowConfig()).solve(tr, depth_at, {f.kf for f in tr.frames})
+    assert r.ok, r.reason
+    c = r.camera
+    assert abs(c.fx / K[0, 0] - 1) < 0.003 and abs(c.cx - K[0, 2]) < 1.0 and abs(c.cy - K[1, 2]) < 1.0, c
+    assert r.rms_px < 0.05, r.rms_px
+
+
 def test_a_patch_that_moves_on_its_own_is_rejected(turns):
     """Two frames of a turn, with a textured 120x80 patch pasted 8 px further right and down in the second: the
     static tracks survive, and the epipolar RANSAC rejects the mover's. (A mover sliding along its epipolar lines

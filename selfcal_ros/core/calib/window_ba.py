@@ -113,6 +113,11 @@ def _optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, iteration
     restarts there with 10x its damping, as for a step that raised the cost; after 6 such steps in a row it stops."""
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(iterations)
+    # Damping scaled by the Hessian's diagonal, not lambda times the identity: the window mixes pixels, metres and
+    # priors of 1e-4..1e-3 (anchor, skew, aspect), and with identity damping the Cholesky of a 98 deg corner at
+    # 1242x375 was indeterminate below lambda 1e5, so LM ended each iteration without a step (exact tracks from
+    # 0.9 x f stopped at fx -3.58 %; test_window's corner case).
+    params.setDiagonalDamping(True)
     opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
     err = opt.error()
     limit = behind(values) + max(3, behind.size // 1000) if behind is not None else 0
@@ -295,16 +300,28 @@ def _ray_rotation(pa: np.ndarray, pb: np.ndarray, K: np.ndarray) -> np.ndarray:
     return R
 
 
+def _relative_motion(pa: np.ndarray, pb: np.ndarray, K: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """(R_b_a (3, 3), unit t (3,), inlier mask (N,) bool) of two views from their shared pixels pa, pb (N, 2), from
+    the essential matrix (RANSAC at 1 px, against movers), or None when the pair barely moved (median flow < 0.5 px)
+    or fewer than 15 points pass recoverPose. (cv2.USAC_ACCURATE was tried: on synthetic turns and corners the
+    window's K moved by at most 0.4 %, and rounds took up to twice as long; bench/NOTES.md, session 19.)"""
+    if np.median(np.linalg.norm(pb - pa, axis=1)) < 0.5:
+        return None
+    E, inl = cv2.findEssentialMat(pa, pb, K, cv2.RANSAC, 0.999, 1.0)
+    if E is None or E.shape != (3, 3):
+        return None
+    n, R, t, inl = cv2.recoverPose(E, pa, pb, K, mask=inl)
+    if n < 15:
+        return None
+    return R, t.reshape(3), inl.reshape(-1) > 0
+
+
 def _pair_rotation(pa: np.ndarray, pb: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """R_b_a (3, 3) of two views from their shared pixels pa, pb (N, 2): the essential matrix's (RANSAC at 1 px,
-    against movers), or the ray fit when the pair barely moved or the essential matrix is degenerate."""
-    if np.median(np.linalg.norm(pb - pa, axis=1)) >= 0.5:
-        E, inl = cv2.findEssentialMat(pa, pb, K, cv2.RANSAC, 0.999, 1.0)
-        if E is not None and E.shape == (3, 3):
-            n, R, _t, _ = cv2.recoverPose(E, pa, pb, K, mask=inl)
-            if n >= 15:
-                return R
-    return _ray_rotation(pa, pb, K)
+    """R_b_a (3, 3) of two views from their shared pixels pa, pb (N, 2): the essential matrix's, or the ray fit
+    when the pair barely moved or the essential matrix is degenerate."""
+    motion = _relative_motion(pa, pb, K)
+    return motion[0] if motion is not None else _ray_rotation(pa, pb, K)
 
 
 @dataclass
@@ -412,23 +429,19 @@ class WindowBundle:
         if shared is None:
             return None
         pa, pb = shared
-        if np.median(np.linalg.norm(pb - pa, axis=1)) < 0.5:
+        motion = _relative_motion(pa, pb, K)
+        if motion is None:
             return None
-        E, inl = cv2.findEssentialMat(pa, pb, K, cv2.RANSAC, 0.999, 1.0)
-        if E is None or E.shape != (3, 3):
-            return None
-        n, R, t, inl = cv2.recoverPose(E, pa, pb, K, mask=inl)
-        if n < 15:
-            return None
+        R, t, inl = motion
         T_ab = np.eye(4)                                  # x_b = R x_a + t: camera a -> camera b
-        T_ab[:3, :3], T_ab[:3, 3] = R, t.reshape(3)
+        T_ab[:3, :3], T_ab[:3, 3] = R, t
         Ta = self.poses[a.kf]
         steps = sorted(self.poses)
         before = [k for k in steps if k < a.kf]
         if before:
             scale = float(np.linalg.norm(Ta[:3, 3] - self.poses[before[-1]][:3, 3]))
         else:
-            scale = self._depth_scale(pa[inl.reshape(-1) > 0], pb[inl.reshape(-1) > 0], K, T_ab, a.kf, depth_at)
+            scale = self._depth_scale(pa[inl], pb[inl], K, T_ab, a.kf, depth_at)
         T_ab[:3, 3] *= max(scale, 1e-6)
         return Ta @ np.linalg.inv(T_ab)
 
