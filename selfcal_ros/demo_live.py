@@ -15,6 +15,8 @@ from typing import Any, Callable
 from selfcal_ros.core.cameras.pinhole import PinholeCamera
 from selfcal_ros.errors import UserError
 
+STALL_S = 20.0   # no round running and none ended for this long, after the stream: the node stopped running rounds
+
 
 def _bin(name: str) -> str:
     """The console script next to this interpreter (venv / colcon install), else from PATH."""
@@ -103,12 +105,12 @@ def run_live_demo(out: Path, frames: int = 80, seed: int = 0, nominal_error: flo
                 last_print = time.monotonic()
                 log(f"      t {time.monotonic() - t_start:5.0f} s  rounds {rounds:3d}  accepted {diag.get('accepted')}  "
                     f"{diag.get('reason', '')[:110]}")
-            if rounds != last_rounds:
+            if rounds != last_rounds or float(diag.get("round_running_s", "0")) > 0:
                 last_rounds, last_change = rounds, time.monotonic()
-            # Done once the node has had its idle rounds after the stream ended (or has stopped running rounds:
-            # no new round in 60 s; a round over the whole 60-frame window took more than 20 s on 2 loaded cores).
+            # Done once the node has had its idle rounds after the stream ended, or has stopped running rounds:
+            # none running and none ended for 20 s (a round in progress, however long, is not a stop).
             if rounds_at_end is not None and (rounds > rounds_at_end + idle_rounds
-                                              or (rounds > 0 and time.monotonic() - last_change > 60)):
+                                              or (rounds > 0 and time.monotonic() - last_change > STALL_S)):
                 break
         else:
             log(f"      stopped at the {timeout:.0f} s limit")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import time
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -106,9 +107,20 @@ def test_a_whole_session_without_ros(tiny_model, tmp_path):  # noqa: F811
     for i, im in enumerate(frames):
         s.enqueue(_image_msg(im, 1.0 + 0.1 * i), decode_image)
     assert s.ingest_pending() == 12 and s.calibrator.frames_seen == 12 and s.frame_id == "cam"
+    during = []                             # /diagnostics inside each round (0.2 s into the first)
+    run_round = s.calibrator.run_round
+
+    def observed_round():
+        time.sleep(0.0 if during else 0.2)
+        during.append(float(session_status(s)[2]["round_running_s"]))
+        return run_round()
+
+    s.calibrator.run_round = observed_round
     ran = [s.worker_step() for _ in range(3 + params["idle_rounds"])]
     assert ran[0] and not ran[-1] and s.calibrator.rounds == sum(ran)   # the idle rounds end on an unchanged buffer
+    assert len(during) == sum(ran) and during[0] >= 0.2
     level, message, values = session_status(s)
+    assert values["round_running_s"] == "0.0" and s.round_started is None
     # 12 frames of a random-weight model observe nothing: an OK hold that keeps the nominal, and says why
     assert level == OK and s.code is HoldReason.NOT_OBSERVABLE and message.startswith("hold: not observable")
     assert values["hold_reason"] == "not_observable" and values["rounds"] == str(s.calibrator.rounds) and values["fx"] == "190.000"

@@ -2,6 +2,8 @@
 diagnostic_msgs' OK / WARN / ERROR byte values, so the node only wraps them in a message."""
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from selfcal_ros.core.gate import HoldReason
@@ -20,9 +22,12 @@ def session_status(s) -> tuple[int, str, dict[str, str]]:
     lat, dec, lag = _ms(s.latencies), _ms(s.decode_times), _ms(sup.lags)
     faults = sup.fault_lines()
     still = (s.last_stamp - s.keyframe_stamp) if s.last_stamp is not None and s.keyframe_stamp is not None else 0.0
+    started = s.round_started    # read once: the worker clears it when the round ends
+    running = time.monotonic() - started if started is not None else 0.0
     values = {"state": s.state, "confidence": f"{s.confidence:.3f}", "reason": s.reason,
               "hold_reason": s.code.value if s.code is not None else "",
-              "rounds": str(cal.rounds if cal else 0), "steps": str(cal.steps if cal else 0),
+              "rounds": str(cal.rounds if cal else 0), "round_running_s": f"{running:.1f}",
+              "steps": str(cal.steps if cal else 0),
               "loss": f"{s.last_loss:.5f}", "accepted": str(s.accepted),
               "received": str(s.received), "frames": str(cal.frames_seen if cal else 0),
               "keyframes": str(cal.keyframes if cal else 0),

@@ -54,6 +54,7 @@ class CalibrationSession:
         self.lens_values: dict[str, float] = {}
         self.learned_values: dict[str, str] = {}     # the learned path's K and 1-sigma after the last round
         self.accepted = 0
+        self.round_started: float | None = None   # time.monotonic() at the start of the running round, else None
         self.frame_id, self.last_stamp = "", None
         self.keyframe_stamp: float | None = None   # stamp of the newest keyframe (stationary detection)
         self.encoding = ""
@@ -325,7 +326,12 @@ class CalibrationSession:
         if not self.schedule.due(cal):
             return False
         self.supervisor.failpoint("worker_round")
-        self.on_estimate(cal.run_round())
+        self.round_started = time.monotonic()
+        try:
+            est = cal.run_round()
+        finally:
+            self.round_started = None
+        self.on_estimate(est)
         self.supervisor.recovered("worker")
         return True
 
