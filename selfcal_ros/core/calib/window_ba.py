@@ -651,7 +651,14 @@ class WindowBundle:
         w, h = self.camera.width, self.camera.height
         self._place(tracker, depth_at, train_kf)
         frames_kf = [f.kf for f in tracker.frames]
-        obs = self._in_front(tracker.observations(train_kf, cfg.min_obs), frames_kf)
+        seen = tracker.observations(train_kf, cfg.min_obs)
+        obs = self._in_front(seen, frames_kf)
+        for tid in seen.keys() - obs.keys():
+            # Behind a camera that sees it (an outlier, or a start from a round ago that a new keyframe sees from
+            # the other side): dropped, and triangulated again from the poses at the next round. Kept, it would
+            # be a folded point of the window (test_window_cheirality's real KITTI case).
+            self.points.pop(tid, None)
+            self.priors.pop(tid, None)
         train_order = [k for k in frames_kf if k in train_kf]
         if len(train_order) < 3 or len(obs) < 20:
             return self._failed(f"too few tracks in the window ({len(obs)} triangulated landmarks seen "
