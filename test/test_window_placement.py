@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import torch
 
-from selfcal_ros.core.calib.tracks import FrameTracks, TrackerConfig, lk_params
+from selfcal_ros.core.calib.tracks import FrameTracks, TrackerConfig, WindowTracker, lk_params
 from selfcal_ros.core.calib.window_ba import WindowBundle
 from selfcal_ros.core.calib.window_estimator import Evidence, WindowEstimator
 from selfcal_ros.core.cameras.pinhole import PinholeCamera
@@ -85,3 +85,36 @@ def test_the_lk_window_covers_the_same_angle_at_any_width():
     cfg = TrackerConfig()
     sides = {w: lk_params(cfg, w)["winSize"][0] for w in (320, 640, 1242, 1920)}
     assert sides == {320: 9, 640: 11, 1242: 21, 1920: 33}
+
+
+def test_a_keyframe_posed_this_round_triangulates_nothing_until_a_solve_has_placed_it():
+    """Keyframes 0-2 were solved in an earlier round; keyframe 3 is new, started by PnP. Tracks seen in all four
+    become landmarks from the solved keyframes alone; tracks born in keyframe 2 (seen in 2 and 3) wait: their only
+    other view is the new keyframe, whose start pose no solve has checked. Why: on a synthetic corner with movers
+    at 1242x375 (seed 5), near points triangulated from a new keyframe's PnP start sat at twice their depth, held
+    that keyframe 0.8 deg and 6 % of the window off, and the calibration steps then walked fx +11 % in one round.
+    Once keyframe 3 has been solved (its pose kept), the waiting tracks are triangulated."""
+    rng = np.random.default_rng(1)
+    cam = PinholeCamera(1242, 375, 720.0, 720.0, 610.0, 180.0)
+    K = cam.K
+    poses = [_pose(2.0 * i, (1.0 * i, 0.0, 0.3 * i)) for i in range(4)]      # sideways: parallax everywhere
+    X = np.c_[rng.uniform(-15, 15, 200), rng.uniform(-2, 2, 200), rng.uniform(10, 30, 200)]
+
+    def seen(T: np.ndarray, pts: np.ndarray) -> np.ndarray:
+        pc = (pts - T[:3, 3]) @ T[:3, :3]
+        q = pc @ K.T
+        return (q[:, :2] / q[:, 2:3]).astype(np.float32)
+
+    old, young = np.arange(100), np.arange(100, 200)       # tracks of keyframes 0-3, and born in keyframe 2
+    frames = [FrameTracks(i, 0.1 * i, old if i < 2 else np.r_[old, young],
+                          seen(poses[i], X[:100] if i < 2 else X)) for i in range(4)]
+    tracker = WindowTracker()
+    tracker.frames = frames
+    ba = WindowBundle(cam)
+    ba.poses = {i: poses[i].copy() for i in range(3)}
+    nan_depth = lambda kf, p: np.full(len(p), np.nan)      # noqa: E731 (only the window's first pair uses it)
+    ba._place(tracker, nan_depth, {0, 1, 2, 3})
+    assert 3 in ba.poses and np.allclose(ba.poses[3][:3, 3], poses[3][:3, 3], atol=1e-3)     # PnP on the old
+    assert set(ba.points) == set(old.tolist())
+    ba._place(tracker, nan_depth, {0, 1, 2, 3})             # keyframe 3 is now one of the window's solved poses
+    assert set(ba.points) == set(range(200))

@@ -354,8 +354,10 @@ class WindowBundle:
         Depth-free on purpose: a depth net that has never seen the vehicle's roads put PnP starts tens of degrees
         off on real KITTI frames (measured, session 4). A new keyframe's pose comes from RANSAC PnP on triangulated
         landmarks, else from the essential matrix with the previous keyframe (scaled by the previous step); the
-        learned depth only sets the metric scale of the window's first pair. Through a lens this runs on the tracks
-        undistorted at the warm start's K (a start only: the solve itself projects through the lens)."""
+        learned depth only sets the metric scale of the window's first pair. New landmarks come from keyframes that a
+        solve has placed: a keyframe started this round lends its views from the next round on (see the comment
+        below). Through a lens this runs on the tracks undistorted at the warm start's K (a start only: the solve
+        itself projects through the lens)."""
         K = self.camera.K
         if self.kind.lens is not None:
             tracker = WindowTracker(tracker.config, tracker.window,
@@ -368,6 +370,7 @@ class WindowBundle:
         for tid in [t for t in self.points if t not in alive_ids or t in tracker.rejected]:
             self.points.pop(tid, None)
             self.priors.pop(tid, None)
+        solved = set(self.poses)
         prev = None
         for f in tracker.frames:
             if f.kf not in self.poses:
@@ -378,7 +381,13 @@ class WindowBundle:
                     T = self._rotation_step(prev, f, K, tracker.rejected)
                 self.poses[f.kf] = T if T is not None else (np.eye(4) if prev is None else self.poses[prev.kf].copy())
             prev = f
-        self._triangulate(tracker, depth_at, train_kf)
+        # New landmarks only from keyframes a solve has placed (all of them in the window's first round). Why: points
+        # triangulated from a new keyframe's PnP start inherit its error, and the solve can settle into that error
+        # instead of correcting it (measured: a synthetic corner with movers at 1242x375, seed 5: near points at
+        # twice their depth held the new keyframe 0.8 deg off, and the calibration steps then walked fx 716 -> 804
+        # px in one round, truth 721.5; with this, 703-713 px in every round).
+        placed = train_kf & solved
+        self._triangulate(tracker, depth_at, placed if len(placed) >= 2 else train_kf)
         self._pair_orientations(tracker, K)
 
     def _pair_orientations(self, tracker: WindowTracker, K: np.ndarray) -> None:
