@@ -150,10 +150,10 @@ def test_exact_tracks_through_a_k3_or_rational_lens_give_back_the_true_K(info, r
 def test_replay_of_a_distorted_bag_with_D_held_recalibrates_K(tmp_path):
     """Raw frames through a k1 -0.28, k2 0.07 lens (turns, seed 0, 45 frames, 640x192), the nominal's focal 15 %
     off, its principal point and D the true ones. Measured: fx +0.76 % (session 7, before the pair test ran on
-    undistorted tracks: +1.57 %), cx and cy held; seeds 1-4 and 1242x375 in bench/results/distortion.json (fx
-    +0.22..+0.64 %, session 18; 0.49-1.16 % in session 9). The same bag with D left out of the camera_info (the
-    old behaviour) publishes nothing (the window finds K unobservable, 1-sigma 5 %). The report says which D goes out with the K, and an estimator that would
-    ignore the lens is refused."""
+    undistorted tracks: +1.57 %), cx and cy held; seeds 0-4 and 1242x375 in bench/results/distortion.json (fx
+    −0.23..+1.31 %, session 20; +0.22..+0.64 % in session 18). The same bag with D left out of the camera_info (the
+    old behaviour) publishes nothing (the window finds K unobservable, 1-sigma 5 %). The report says which D goes
+    out with the K, and an estimator that would ignore the lens is refused."""
     from conftest import run_cli
     from selfcal_ros.data.synthetic import write_bag
     from test_window import _never_worse, _params, _replay

@@ -53,6 +53,18 @@ def _exact_tracks(seq, noise_px: float, rng: np.random.Generator) -> WindowTrack
     return tr
 
 
+def _far_depth(seq):
+    """depth_at(keyframe, (N, 2) pixels) -> (N,) the sequence's true depth there, 1.3x too far (a learned depth's
+    scale error)."""
+    h, w = seq.depth.shape[1:]
+
+    def depth_at(kf: int, pts: np.ndarray) -> np.ndarray:
+        u = np.clip(np.round(pts[:, 0]).astype(int), 0, w - 1)
+        v = np.clip(np.round(pts[:, 1]).astype(int), 0, h - 1)
+        return 1.3 * seq.depth[kf][v, u]
+    return depth_at
+
+
 def test_exact_tracks_give_back_the_true_K_from_a_15_percent_wrong_start(turns):
     """The solver, its gauge and the learned-depth prior (here the true depth, 1.3x too far) add no bias: from
     fx +15 %, cx -12 px, cy +4 px, three warm-started rounds on exact tracks end at the truth."""
@@ -62,11 +74,7 @@ def test_exact_tracks_give_back_the_true_K_from_a_15_percent_wrong_start(turns):
     start = PinholeCamera(640, 192, 1.15 * K[0, 0], 1.15 * K[1, 1], K[0, 2] - 12, K[1, 2] + 4)
     tr = _exact_tracks(seq, 0.0, np.random.default_rng(0))
 
-    def depth_at(kf: int, pts: np.ndarray) -> np.ndarray:
-        u = np.clip(np.round(pts[:, 0]).astype(int), 0, 639)
-        v = np.clip(np.round(pts[:, 1]).astype(int), 0, 191)
-        return 1.3 * seq.depth[kf][v, u]
-
+    depth_at = _far_depth(seq)
     ba = WindowBundle(start, WindowConfig(iterations=100))
     for _ in range(3):
         r = ba.solve(tr, depth_at, {f.kf for f in tr.frames})
@@ -88,11 +96,7 @@ def test_exact_tracks_over_a_corner_converge_in_one_round_from_a_10_percent_low_
     K = seq.K
     start = PinholeCamera(1242, 375, 0.9 * K[0, 0], 0.9 * K[1, 1], K[0, 2] + 12, K[1, 2] - 3.5)
     tr = _exact_tracks(seq, 0.0, np.random.default_rng(0))
-
-    def depth_at(kf: int, pts: np.ndarray) -> np.ndarray:
-        u = np.clip(np.round(pts[:, 0]).astype(int), 0, 1241)
-        v = np.clip(np.round(pts[:, 1]).astype(int), 0, 374)
-        return 1.3 * seq.depth[kf][v, u]
+    depth_at = _far_depth(seq)
 
     r = WindowBundle(start, WindowConfig()).solve(tr, depth_at, {f.kf for f in tr.frames})
     assert r.ok, r.reason

@@ -2,7 +2,8 @@
 
 A keyframe that neither PnP nor the essential matrix can place (a fast turn: little translation for the rotation,
 the old landmarks out of view) starts from the rotation fitted to its tracks' rays; one real case of the stall
-that fixed (a synthetic corner with movers and noise at 1242x375) and one exact case of the fit."""
+that fixed (a synthetic corner with movers and noise at 1242x375) and one exact case of the fit. A keyframe placed
+this round lends no view to a new landmark until a solve has placed it."""
 from __future__ import annotations
 
 import cv2
@@ -24,6 +25,12 @@ def _pose(yaw_deg: float, t: tuple[float, float, float]) -> np.ndarray:
     return T
 
 
+def _project(K: np.ndarray, T_world_cam: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """(N, 3) world points -> (N, 2) float32 pixels in the camera at T_world_cam."""
+    q = ((X - T_world_cam[:3, 3]) @ T_world_cam[:3, :3]) @ K.T
+    return (q[:, :2] / q[:, 2:3]).astype(np.float32)
+
+
 def test_a_keyframe_without_pnp_or_essential_starts_from_its_rays_rotation():
     """Keyframes 0 and 1 are posed (a 0.5 m step); keyframe 2 turned 6 deg about y and moved another 0.5 m. Its
     rays' rotation and the previous step's translation give its start: the rotation within 0.2 deg (measured
@@ -39,9 +46,7 @@ def test_a_keyframe_without_pnp_or_essential_starts_from_its_rays_rotation():
     X = X @ ba.poses[1][:3, :3].T + ba.poses[1][:3, 3]      # in front of keyframe 1
 
     def seen(T: np.ndarray) -> np.ndarray:
-        pc = (X - T[:3, 3]) @ T[:3, :3]
-        q = pc @ K.T
-        return (q[:, :2] / q[:, 2:3]).astype(np.float32)
+        return _project(K, T, X)
 
     ids = np.arange(300)
     b_pts = seen(truth)
@@ -88,9 +93,10 @@ def test_the_lk_window_covers_the_same_angle_at_any_width():
 
 
 def test_a_keyframe_posed_this_round_triangulates_nothing_until_a_solve_has_placed_it():
-    """Keyframes 0-2 were solved in an earlier round; keyframe 3 is new, started by PnP. Tracks seen in all four
-    become landmarks from the solved keyframes alone; tracks born in keyframe 2 (seen in 2 and 3) wait: their only
-    other view is the new keyframe, whose start pose no solve has checked. Why: on a synthetic corner with movers
+    """Keyframes 0-2 were solved in an earlier round; keyframe 3 is new (no landmarks yet, so the essential matrix
+    with keyframe 2 starts it). Tracks seen in all four become landmarks from the solved keyframes alone; tracks
+    born in keyframe 2 (seen in 2 and 3) wait: their only other view is the new keyframe, whose start pose no solve
+    has checked. Why: on a synthetic corner with movers
     at 1242x375 (seed 5), near points triangulated from a new keyframe's PnP start sat at twice their depth, held
     that keyframe 0.8 deg and 6 % of the window off, and the calibration steps then walked fx +11 % in one round.
     Once keyframe 3 has been solved (its pose kept), the waiting tracks are triangulated."""
@@ -100,21 +106,16 @@ def test_a_keyframe_posed_this_round_triangulates_nothing_until_a_solve_has_plac
     poses = [_pose(2.0 * i, (1.0 * i, 0.0, 0.3 * i)) for i in range(4)]      # sideways: parallax everywhere
     X = np.c_[rng.uniform(-15, 15, 200), rng.uniform(-2, 2, 200), rng.uniform(10, 30, 200)]
 
-    def seen(T: np.ndarray, pts: np.ndarray) -> np.ndarray:
-        pc = (pts - T[:3, 3]) @ T[:3, :3]
-        q = pc @ K.T
-        return (q[:, :2] / q[:, 2:3]).astype(np.float32)
-
     old, young = np.arange(100), np.arange(100, 200)       # tracks of keyframes 0-3, and born in keyframe 2
     frames = [FrameTracks(i, 0.1 * i, old if i < 2 else np.r_[old, young],
-                          seen(poses[i], X[:100] if i < 2 else X)) for i in range(4)]
+                          _project(K, poses[i], X[:100] if i < 2 else X)) for i in range(4)]
     tracker = WindowTracker()
     tracker.frames = frames
     ba = WindowBundle(cam)
     ba.poses = {i: poses[i].copy() for i in range(3)}
     nan_depth = lambda kf, p: np.full(len(p), np.nan)      # noqa: E731 (only the window's first pair uses it)
     ba._place(tracker, nan_depth, {0, 1, 2, 3})
-    assert 3 in ba.poses and np.allclose(ba.poses[3][:3, 3], poses[3][:3, 3], atol=1e-3)     # PnP on the old
+    assert 3 in ba.poses and np.allclose(ba.poses[3][:3, 3], poses[3][:3, 3], atol=1e-3)     # its start
     assert set(ba.points) == set(old.tolist())
     ba._place(tracker, nan_depth, {0, 1, 2, 3})             # keyframe 3 is now one of the window's solved poses
     assert set(ba.points) == set(range(200))
