@@ -96,10 +96,10 @@ def test_a_keyframe_posed_this_round_triangulates_nothing_until_a_solve_has_plac
     """Keyframes 0-2 were solved in an earlier round; keyframe 3 is new (no landmarks yet, so the essential matrix
     with keyframe 2 starts it). Tracks seen in all four become landmarks from the solved keyframes alone; tracks
     born in keyframe 2 (seen in 2 and 3) wait: their only other view is the new keyframe, whose start pose no solve
-    has checked. Why: on a synthetic corner with movers
-    at 1242x375 (seed 5), near points triangulated from a new keyframe's PnP start sat at twice their depth, held
-    that keyframe 0.8 deg and 6 % of the window off, and the calibration steps then walked fx +11 % in one round.
-    Once keyframe 3 has been solved (its pose kept), the waiting tracks are triangulated."""
+    has checked. Why: on a synthetic corner with movers at 1242x375 (seed 5), near points triangulated from a new
+    keyframe's PnP start sat at twice their depth, held that keyframe 0.8 deg and 6 % of the window off, and the
+    calibration steps then walked fx +11 % in one round. Once keyframe 3 has been solved (its pose kept), the
+    waiting tracks are triangulated."""
     rng = np.random.default_rng(1)
     cam = PinholeCamera(1242, 375, 720.0, 720.0, 610.0, 180.0)
     K = cam.K
