@@ -25,6 +25,7 @@ recalibrator:
     pose_pull_weight: 0.01
     learned_sigma_floor: 0.05
     max_disagreement_sigmas: 3.0
+    learned_settle: 0.005
     buffer_size: 64
     lr_intrinsics: 0.01
     lr_pose: 0.0001

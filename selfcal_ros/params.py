@@ -73,7 +73,11 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("learned_sigma_floor", 0.05, "Learned path: least relative 1-sigma of its focal (the accuracy it is "
               "trusted to; measured in bench/results/learned.json)", 1e-6, 1.0),
     ParamSpec("max_disagreement_sigmas", 3.0, "An accept holds when the learned and the geometric focal are further "
-              "outside the span from the published to the geometric focal than this many combined 1-sigmas", 0.0, 1000.0),
+              "outside the span from the published to the geometric focal than this many combined 1-sigmas, once the "
+              "learned focal has settled", 0.0, 1000.0),
+    ParamSpec("learned_settle", 0.005, "Learned path: its focal has settled when its last 3 rounds lie within this "
+              "(relative; one gradient step moves it ~0.5 %); only a settled learned focal can hold an accept",
+              1e-6, 1.0),
     ParamSpec("buffer_size", 64, "Most triplets kept in the buffer (oldest dropped)", 3, 10000),
     ParamSpec("lr_intrinsics", 1e-2, "Adam learning rate of the IntrinsicNet", 0.0, 1.0),
     ParamSpec("lr_pose", 1e-4, "Adam learning rate of the pose net (decoder; used when pose_refine is off)",

@@ -90,11 +90,18 @@ def test_disagreement_allows_a_lagging_learned_focal_and_flags_one_beyond_the_mo
 
 
 def test_learned_sigma_is_infinite_until_three_rounds_and_never_below_the_floor():
-    assert learned_sigma([100.0, 101.0], 0.05) == (math.inf, False)
-    sigma, settled = learned_sigma([100.0, 100.5, 100.2], 0.05)
+    assert learned_sigma([100.0, 101.0], 0.05, 0.005) == (math.inf, False)
+    sigma, settled = learned_sigma([100.0, 100.3, 100.1], 0.05, 0.005)
     assert sigma == 0.05 and settled
-    sigma, settled = learned_sigma([80.0, 90.0, 100.0, 110.0], 0.05)
+    sigma, settled = learned_sigma([80.0, 90.0, 100.0, 110.0], 0.05, 0.005)
     assert sigma > 0.1 and not settled
+
+
+def test_a_learned_focal_moving_a_percent_a_round_has_not_settled():
+    """Adam's steps at full speed (corner seed 6: +1 % a round): inside the sigma floor, but still moving."""
+    sigma, settled = learned_sigma([100.0, 101.0, 102.0, 103.0, 104.0], 0.05, 0.005)
+    assert sigma == 0.05 and not settled
+    assert learned_sigma([100.0, 101.0, 102.0, 103.0, 104.0], 0.05, 0.03)[1]     # a looser tolerance: settled
 
 
 @pytest.fixture(scope="module")
@@ -152,13 +159,15 @@ def test_a_disagreeing_learned_focal_holds_an_accept_and_says_why(turned):
     accept = dc_replace(decision, accepted=True, camera=proposal, code=HoldReason.ACCEPTED)
     learned = dc_replace(est.learned, camera=PinholeCamera(proposal.width, proposal.height, published.fx * 1.3,
                                                            published.fy * 1.3, published.cx, published.cy),
-                         sigma_rel=0.05)
+                         sigma_rel=0.05, settled=True)
     held = cal.learning.cross_check(accept, learned, 0.005 * proposal.fx, published)
     assert not held.accepted and held.code is HoldReason.DISAGREEMENT
     assert held.camera == published and "learned K" in held.reason and "geometric K" in held.reason
     on_its_way = dc_replace(learned, camera=PinholeCamera(proposal.width, proposal.height, published.fx * 0.97,
                                                           published.fy * 0.97, published.cx, published.cy))
     assert cal.learning.cross_check(accept, on_its_way, 0.005 * proposal.fx, published) is accept
+    running = dc_replace(learned, settled=False)         # as far off, but still moving: says no minimum yet
+    assert cal.learning.cross_check(accept, running, 0.005 * proposal.fx, published) is accept
 
 
 def test_the_node_diagnostics_carry_the_learned_K_and_the_network_steps(ros_ctx, tiny_model, tmp_path):

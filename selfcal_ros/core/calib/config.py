@@ -58,6 +58,9 @@ class CalibratorConfig:
     # The learned focal's relative 1-sigma is at least this: its measured error (bench/results/learned.json).
     learned_sigma_floor: float = 0.05
     max_disagreement_sigmas: float = 3.0   # learned and geometric focal further apart than this (combined): hold
+    # Settled: the learned focal's last 3 rounds within this (relative). One step moves it ~0.5 % (lr_intrinsics on
+    # the sigmoid's logit near mid-range), so within one step in 2 x learn_steps steps: the steps no longer agree.
+    learned_settle: float = 0.005
     seed: int = 0
     gate: GateConfig = field(default_factory=GateConfig)
 

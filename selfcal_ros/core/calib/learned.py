@@ -39,7 +39,7 @@ class LearnedEstimate:
     """The learned path's state after a round: its K (image size), how sure it is, what it cost."""
     camera: PinholeCamera
     sigma_rel: float            # 1-sigma of the focal, relative to it (learned_sigma)
-    settled: bool               # the focal stopped moving: the disagreement test applies
+    settled: bool               # the focal stopped moving (learned_sigma): the disagreement test applies
     steps: int                  # network steps since the last reset
     loss_first: float           # the round's first and last training loss
     loss_last: float
@@ -114,20 +114,22 @@ def bundle_rotations(poses: dict[int, np.ndarray], kfs: tuple[int, int, int]) ->
     return torch.from_numpy(np.stack(rows)).float()
 
 
-def learned_sigma(history: list[float], floor: float) -> tuple[float, bool]:
+def learned_sigma(history: list[float], floor: float, settle: float) -> tuple[float, bool]:
     """The learned focal's 1-sigma relative to it, and whether it has settled, from its value after each of the
     recent rounds (oldest first).
 
     Why not a covariance: the photometric loss is no likelihood with a known noise, and the learned focal is biased
     by the depth and pose nets as much as it is noisy; `floor` is the accuracy the learned path is trusted to
-    (its measured error). Settled (reported, for the operator): at least 3 rounds, the last 3 within `floor` of
-    each other. Before 3 rounds the sigma is infinite and nothing is cross-checked."""
+    (its measured error). Settled: at least 3 rounds, the last 3 within `settle` (relative) of each other. Why:
+    Adam's steps have a fixed size, so a focal whose steps agree in sign moves at ~1-2.4 % a round wherever the
+    loss's minimum is, and where it stands then says only which way the gradient points (measured, corner seed 6:
+    +1 % a round to +35 % while the window's focal stayed within 0.3 %). Before 3 rounds the sigma is infinite."""
     if len(history) < 3:
         return math.inf, False
     recent = np.asarray(history[-3:])
     rel = np.asarray(history) / history[-1]
     spread = float(np.std(rel))
-    return max(floor, spread), bool(np.ptp(recent) / abs(history[-1]) <= floor)
+    return max(floor, spread), bool(np.ptp(recent) / abs(history[-1]) <= settle)
 
 
 def disagreement(learned: float, sigma_learned: float, published: float, geometric: float, sigma_geometric: float

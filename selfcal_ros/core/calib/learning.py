@@ -80,7 +80,8 @@ class OnlineLearning:
         del self._history[:-cfg.aggregate_rounds]
         # The estimate: the median over the recent rounds (one step moves the focal by ~0.5 %, so single rounds wobble)
         camera = PinholeCamera(*size, **{n: float(np.median([v[n] for v in self._history])) for n in PARAM_NAMES})
-        sigma, settled = learned_sigma([v["fx"] for v in self._history], cfg.learned_sigma_floor)
+        sigma, settled = learned_sigma([v["fx"] for v in self._history], cfg.learned_sigma_floor,
+                                        cfg.learned_settle)
         return LearnedEstimate(camera, sigma, settled, self._steps, float(checked[0]), float(checked[len(losses) - 1]))
 
     def anchor(self, camera: Camera) -> None:
@@ -96,10 +97,13 @@ class OnlineLearning:
 
     def cross_check(self, decision: GateDecision, learned: LearnedEstimate, sigma_fx_px: float,
                     published: Camera) -> GateDecision:
-        """An accept (or a no-change hold) stands only while the learned focal lies between the published and the
-        geometric focal, within max_disagreement_sigmas combined sigmas (learned.disagreement); otherwise the round
-        holds with HoldReason.DISAGREEMENT, both estimates in the reason."""
+        """An accept (or a no-change hold) stands unless the learned focal has settled (learned_sigma) outside the
+        span from the published to the geometric focal, by more than max_disagreement_sigmas combined sigmas
+        (learned.disagreement); then the round holds with HoldReason.DISAGREEMENT, both estimates in the reason.
+        A learned focal still moving vetoes nothing: it has not said where its minimum is."""
         cfg = self.nets.config
+        if not learned.settled:
+            return decision
         proposal = decision.camera
         k = disagreement(learned.camera.fx, learned.sigma_rel, published.fx, proposal.fx, sigma_fx_px / proposal.fx)
         if k <= cfg.max_disagreement_sigmas:
