@@ -39,7 +39,9 @@ def main() -> int:
     ap.add_argument("--dcx", type=float, default=0.0)
     ap.add_argument("--dcy", type=float, default=0.0)
     ap.add_argument("--every", type=int, default=3, help="a round every this many keyframes")
-    ap.add_argument("--track-age", type=int, default=8, help="TrackerConfig.max_track_age")
+    ap.add_argument("--track-age", type=int, default=8, help="TrackerConfig.max_track_age (where not refined)")
+    ap.add_argument("--affine-age", type=int, default=12, help="TrackerConfig.affine_track_age")
+    ap.add_argument("--no-affine", action="store_true", help="LK alone (TrackerConfig.affine_min_side 0)")
     ap.add_argument("--corners", type=int, default=600, help="TrackerConfig.max_corners")
     ap.add_argument("--kitti", action="store_true", help="the shared real KITTI frames instead (truth P_rect_02)")
     ap.add_argument("--kitti-rotated", type=float, default=None, metavar="YAW",
@@ -82,7 +84,9 @@ def main() -> int:
     est = WindowEstimator(distortion=lens, refine_distortion=a.refine is not None)
     if a.refine is not None:
         start = DistortedPinhole.of(start, lens.with_radial(a.refine * lens.coeffs[0], a.refine * lens.coeffs[1]))
-    est.tracker = WindowTracker(TrackerConfig(max_track_age=a.track_age, max_corners=a.corners), est.window)
+    tracking = TrackerConfig(max_track_age=a.track_age, max_corners=a.corners, affine_track_age=a.affine_age,
+                             affine_min_side=0 if a.no_affine else TrackerConfig.affine_min_side)
+    est.tracker = WindowTracker(tracking, est.window)
 
     def depth(x: torch.Tensor) -> torch.Tensor:
         return torch.full((len(x), 1, x.shape[2], x.shape[3]), 15.0)

@@ -71,7 +71,7 @@ def test_real_kitti_window_with_the_true_k_keeps_its_tracks():
     truth = PinholeCamera(1242, 375, 721.5377, 721.5377, 609.5593, 172.8540)
     est = WindowEstimator()
     depth = lambda x: torch.full((len(x), 1, x.shape[2], x.shape[3]), 15.0)   # only the first pair's scale
-    landmarks = []
+    landmarks, lost, seen = [], set(), set()
     for i, f in enumerate(files):
         rgb = cv2.cvtColor(cv2.imread(f), cv2.COLOR_BGR2RGB)
         net = torch.from_numpy(cv2.resize(rgb, (320, 96))).permute(2, 0, 1).float() / 255
@@ -84,7 +84,13 @@ def test_real_kitti_window_with_the_true_k_keeps_its_tracks():
         assert r.rms_px < 1.5, (i, r)
         assert max(r.rotation_range_deg.values()) < 1.0, (i, r.rotation_range_deg)   # a straight road
         landmarks.append(r.landmarks)
-    assert landmarks == sorted(landmarks), landmarks                 # the window grows: no round lost its tracks
+        lost |= seen - set(est.bundle.points)
+        seen = set(est.bundle.points)
+    # The window grows (20 keyframes in a 64 window): no round lost a landmark (a fold drops them by the hundred)
+    # but those the epipolar check rejected later, which takes a track's earlier observations with it (measured:
+    # 23 of 163 between the first two rounds, cars that RANSAC caught once they had moved).
+    assert lost <= est.tracker.rejected, (landmarks, len(lost - est.tracker.rejected))
+    assert landmarks[-1] > landmarks[0], landmarks
     behind = Cheirality(*map(np.array, zip(*[(f.kf, int(t)) for f in est.tracker.frames if f.kf in est.bundle.poses
                                              and not est.is_held(f.kf) for t in f.ids if int(t) in est.bundle.points
                                              and int(t) not in est.tracker.rejected])))

@@ -7,7 +7,10 @@ Each new keyframe:
 - fundamental-matrix RANSAC on the pair: a point that breaks the dominant (static-scene) epipolar geometry is an
   independently moving object, and its whole track is rejected;
 - replenishment up to `max_corners`, away from the surviving tracks, at the full tracking resolution;
-- a track older than `max_track_age` keyframes goes on under a new id (bounded KLT drift per landmark);
+- where LK's window is large enough (`affine_min_side`), each track's point is refined by fitting its birth
+  template with an affine warp (affine_klt.py): LK's translated window errs where the scene deforms it;
+- a track older than `max_track_age` keyframes (`affine_track_age` where refined) goes on under a new id
+  (bounded KLT drift per landmark);
 - when no track survives (a cut, a cover), the window restarts at that keyframe.
 Images are normalised to one mean and contrast first (exposure changes).
 Pure numpy + OpenCV; no torch, no ROS.
@@ -19,6 +22,8 @@ from typing import Callable
 
 import cv2
 import numpy as np
+
+from selfcal_ros.core.calib.affine_klt import patch_offsets, refine_affine, sample_templates
 
 _LK = dict(maxLevel=3, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
 
@@ -62,6 +67,17 @@ class TrackerConfig:
     # noise) the two sizes tracked alike (0.09-0.10 px a pair).
     lk_window_px: int = 21
     lk_reference_width: int = 1242
+    # Affine refinement against the birth template where LK's window side is at least this (>= ~890 px wide at the
+    # reference 21 px). Why not below: at 640x192 (an 11 px window) it changed nothing measurable (window alone,
+    # turns seeds 0-2) while costing the fit; at 1242x375 it took the tracks' median error from 0.28 to 0.10 px
+    # (bench/NOTES.md "Session 21"). 0 = never.
+    affine_min_side: int = 15
+    # max_track_age where the refinement runs: anchored to its birth template, a track drifts less with age, and a
+    # longer track sees more rotation. Measured, window alone (bench/NOTES.md "Session 22"), realistic corners
+    # seeds 9 / 10: refined at 8 fx +1.48 / +2.56 %, at 12 -0.12 / +0.28 % (LK alone: 8 +2.79 / +1.24, 12 +1.03 /
+    # +0.24). Its cost: turns at 1242x375 seeds 21 / 22, +0.62 / +0.79 % against LK's +0.15 / -0.31 (old patches
+    # deform beyond affine on the S-curves: 0.8 px at age 11).
+    affine_track_age: int = 12
     # Each image is brought to one mean and contrast before tracking: LK assumes constant brightness, and real
     # cameras change exposure from frame to frame (a global gain is removed exactly).
     normalise: bool = True
@@ -92,12 +108,25 @@ class WindowTracker:
     # Why: on raw frames through k1 -0.28 the F-matrix RANSAC kept only tracks whose distortion happened to fit a
     # pinhole pair, and the window's focal came out +3 % from the truth (measured, synthetic turns, 640x192).
     undistort: Callable[[np.ndarray], np.ndarray] | None = None
+    _template: dict[int, np.ndarray] = field(default_factory=dict)   # track -> (P,) its birth patch (affine only)
+    _warp: dict[int, np.ndarray] = field(default_factory=dict)       # track -> (2, 2) its last linear warp
 
     def reset(self) -> None:
         self.frames.clear()
         self.rejected.clear()
         self._prev_grey = None
         self._born.clear()
+        self._template.clear()
+        self._warp.clear()
+
+    def affine(self, width: int) -> bool:
+        """Whether tracks at this tracking width are refined against their birth templates."""
+        side = lk_params(self.config, width)["winSize"][0]
+        return self.config.affine_min_side > 0 and side >= self.config.affine_min_side
+
+    def track_age(self, width: int) -> int:
+        """Keyframes after which a track goes on under a new id, at this tracking width (0: no limit)."""
+        return self.config.affine_track_age if self.affine(width) else self.config.max_track_age
 
     def add(self, kf: int, stamp: float, grey: np.ndarray, mask: np.ndarray | None = None) -> FrameTracks:
         """grey (h, w) uint8 at the tracking size; mask (h, w) bool/uint8 where corners may be (a lens circle)."""
@@ -111,12 +140,17 @@ class WindowTracker:
             if len(ids) == 0:           # a cut, a cover, a bump too large to follow: the window restarts here
                 self.lost_all += 1
                 self.frames.clear()
-            elif self.config.max_track_age > 0:
-                ids = self._renew_old(ids)
+            else:
+                if self.affine(grey.shape[1]):
+                    pts = self._refine(grey, ids, pts)
+                if self.track_age(grey.shape[1]) > 0:
+                    ids = self._renew_old(ids, self.track_age(grey.shape[1]))
         n_old = len(ids)
         pts, ids = self._replenish(grey, pts, ids, mask)
         for t in ids[n_old:].tolist():
             self._born[t] = self._serial
+        if self.affine(grey.shape[1]):
+            self._keep_templates(grey, ids, pts)
         self._serial += 1
         ft = FrameTracks(kf, stamp, ids, pts)
         self.frames.append(ft)
@@ -160,10 +194,42 @@ class WindowTracker:
         keep = np.array([int(i) not in self.rejected for i in ids], bool)
         return ids[keep], b[keep].astype(np.float32)
 
-    def _renew_old(self, ids: np.ndarray) -> np.ndarray:
-        """Track ids (N,) -> the same, with tracks older than max_track_age given new ids (born now)."""
-        old = np.array([self._serial - self._born.get(int(t), self._serial) >= self.config.max_track_age
-                        for t in ids.tolist()], bool)
+    def _refine(self, grey: np.ndarray, ids: np.ndarray, pts: np.ndarray) -> np.ndarray:
+        """LK's points (N, 2) of tracks `ids` -> the same, refined against each track's birth template (a track
+        without one, or whose fit fails, keeps LK's point)."""
+        have = np.array([int(t) in self._template for t in ids.tolist()], bool)
+        if not have.any():
+            return pts
+        side = lk_params(self.config, grey.shape[1])["winSize"][0]
+        sel = ids[have].tolist()
+        T = np.stack([self._template[t] for t in sel])
+        A = np.stack([self._warp[t] for t in sel])
+        p, A, _ = refine_affine(grey, T, patch_offsets(side), pts[have], A)
+        pts = pts.copy()
+        pts[have] = p
+        for t, a in zip(sel, A):
+            self._warp[t] = a
+        return pts
+
+    def _keep_templates(self, grey: np.ndarray, ids: np.ndarray, pts: np.ndarray) -> None:
+        """Birth templates for the tracks that have none (new, or renewed under a new id), from this keyframe;
+        those of ended tracks are dropped."""
+        alive = set(ids.tolist())
+        for d in (self._template, self._warp):
+            for t in [t for t in d if t not in alive]:
+                del d[t]
+        new = np.array([int(t) not in self._template for t in ids.tolist()], bool)
+        if not new.any():
+            return
+        side = lk_params(self.config, grey.shape[1])["winSize"][0]
+        T = sample_templates(grey, pts[new], patch_offsets(side))
+        for t, patch in zip(ids[new].tolist(), T):
+            self._template[t] = patch
+            self._warp[t] = np.eye(2, dtype=np.float32)
+
+    def _renew_old(self, ids: np.ndarray, age: int) -> np.ndarray:
+        """Track ids (N,) -> the same, with tracks `age` keyframes old or more given new ids (born now)."""
+        old = np.array([self._serial - self._born.get(int(t), self._serial) >= age for t in ids.tolist()], bool)
         if not old.any():
             return ids
         ids = ids.copy()

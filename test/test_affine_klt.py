@@ -1,0 +1,101 @@
+"""The affine refinement of KLT tracks against their birth templates (core/calib/affine_klt.py, tracks.py)."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from selfcal_ros.core.calib.affine_klt import patch_offsets, refine_affine, sample_templates
+from selfcal_ros.core.calib.tracks import TrackerConfig, WindowTracker, lk_params, normalise_grey
+
+
+def _texture(seed: int, h: int = 375, w: int = 1242) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    img = cv2.GaussianBlur(rng.uniform(0, 255, (h, w)).astype(np.float32), (0, 0), 2.0)
+    return cv2.normalize(img, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+
+
+def _scaled_and_sheared(img: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """img warped by an 8 % scale, a shear and a shift about the centre -> (image, true points (N, 2), L (2, 2))."""
+    L = np.array([[1.08, 0.05], [-0.02, 1.06]], np.float32)
+    c = np.array([img.shape[1] / 2, img.shape[0] / 2], np.float32)
+    M = np.concatenate([L, (c - L @ c + np.array([3.3, -2.7], np.float32))[:, None]], 1)
+    return cv2.warpAffine(img, M, img.shape[::-1]), (pts @ L.T + M[:, 2]).astype(np.float32), L
+
+
+def test_a_scaled_and_sheared_patch_is_found_where_lk_slides():
+    img = _texture(0)
+    rng = np.random.default_rng(1)
+    pts = np.stack([rng.uniform(60, 1180, 300), rng.uniform(40, 330, 300)], 1).astype(np.float32)
+    cur, true, L = _scaled_and_sheared(img, pts)
+    lk, st, _ = cv2.calcOpticalFlowPyrLK(img, cur, pts.reshape(-1, 1, 2), None, winSize=(21, 21), maxLevel=3)
+    lk = lk.reshape(-1, 2)
+    off = patch_offsets(21)
+    p, A, ok = refine_affine(cur, sample_templates(img, pts, off), off, lk, np.tile(np.eye(2, dtype=np.float32),
+                                                                                      (len(pts), 1, 1)))
+    lk_err = np.median(np.linalg.norm(lk - true, axis=1))
+    err = np.linalg.norm(p - true, axis=1)
+    assert ok.mean() > 0.8
+    assert np.median(err[ok]) < 0.05 < lk_err, (np.median(err[ok]), lk_err)
+    assert np.abs(np.median(A[ok], 0) - L).max() < 0.01          # the warp itself is recovered
+
+
+def test_a_fit_to_the_wrong_patch_keeps_lks_point():
+    img, other = _texture(0), _texture(7)
+    pts = np.array([[300.0, 150.0], [800.0, 200.0], [600.0, 100.0]], np.float32)
+    off = patch_offsets(21)
+    start = pts + 0.4
+    p, A, ok = refine_affine(img, sample_templates(other, pts, off), off, start,
+                             np.tile(np.eye(2, dtype=np.float32), (3, 1, 1)))
+    assert not ok.any()
+    assert np.array_equal(p, start) and np.array_equal(A, np.tile(np.eye(2, dtype=np.float32), (3, 1, 1)))
+
+
+def _true_error(width: int, height: int, affine: bool, frames: int = 8) -> float:
+    """Median |tracked - true| px of the observations 4+ keyframes after their birth, WindowTracker over a
+    synthetic corner (movers, noise, exposure), against the renderer's projection of each track's birth pixel."""
+    from selfcal_ros.data.synthetic import generate
+
+    seq = generate("corner", frames, 5, width, height, movers=3, noise=2.0, exposure=0.2)
+    cfg = TrackerConfig() if affine else TrackerConfig(affine_min_side=0)
+    tr = WindowTracker(cfg, 64)
+    K, Ki = seq.K, np.linalg.inv(seq.K)
+    born: dict[int, tuple[int, np.ndarray]] = {}
+    errs = []
+    for i in range(frames):
+        ft = tr.add(i, 0.1 * i, cv2.cvtColor(seq.images[i], cv2.COLOR_RGB2GRAY))
+        for t, q in zip(ft.ids.tolist(), ft.pts):
+            if t not in born:
+                born[t] = (i, q.copy())
+                continue
+            j, p = born[t]
+            if i - j < 4 or t in tr.rejected:
+                continue
+            d = seq.depth[j][int(round(p[1])), int(round(p[0]))]
+            X = np.linalg.inv(seq.poses[i]) @ seq.poses[j] @ np.r_[(Ki @ np.r_[p, 1.0]) * d, 1.0]
+            x = K @ X[:3]
+            errs.append(np.linalg.norm(q - x[:2] / x[2]))
+    assert len(errs) > 200
+    return float(np.median(errs))
+
+
+def test_tracks_at_1242_px_are_refined_and_closer_to_the_truth():
+    """Measured: 0.35 px with LK alone, 0.20 px refined (corner seed 5, 8 keyframes; 0.36 / 0.20 over 12). Birth
+    points are goodFeaturesToTrack's integer pixels, so the true depth lookup is exact."""
+    assert WindowTracker().affine(1242) and WindowTracker().track_age(1242) == TrackerConfig.affine_track_age
+    lk, refined = _true_error(1242, 375, False), _true_error(1242, 375, True)
+    assert refined < 0.7 * lk, (refined, lk)
+
+
+def test_no_refinement_at_640_px_and_templates_only_for_live_tracks():
+    tr = WindowTracker()
+    assert lk_params(tr.config, 640)["winSize"][0] < tr.config.affine_min_side
+    assert not tr.affine(640) and tr.track_age(640) == tr.config.max_track_age
+    img = _texture(3)
+    tr.add(0, 0.0, img)
+    alive = set(tr.frames[-1].ids.tolist())
+    assert set(tr._template) == alive and all(t.shape == (21 * 21,) for t in tr._template.values())
+    cur, _, _ = _scaled_and_sheared(normalise_grey(img), tr.frames[-1].pts)
+    tr.add(1, 0.1, cur)
+    assert set(tr._template) == set(tr.frames[-1].ids.tolist())
+    tr.reset()
+    assert not tr._template and not tr._warp
