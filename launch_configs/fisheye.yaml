@@ -50,6 +50,7 @@ recalibrator:
     departure_sigmas: 2.5
     max_refine_sigmas: 5.0
     min_departure_gain: 0.003
+    refine_loss_tolerance: 0.002
     max_uncertainty: 0.02
     aggregate_rounds: 5
     holdout_every: 4

@@ -111,6 +111,8 @@ PARAMS: tuple[ParamSpec, ...] = (
               0.0, 1000.0),
     ParamSpec("min_departure_gain", 0.003, "Window estimator: relative held-out reprojection-cost gain the A/B "
               "test must exceed when a parameter leaves its nominal value", 0.0, 1.0),
+    ParamSpec("refine_loss_tolerance", 0.002, "Window estimator: refining an accepted K, the A/B test may score "
+              "the candidate this much (relative held-out cost) above the published K", 0.0, 1.0),
     ParamSpec("max_uncertainty", 0.02, "Window and bundle estimators: largest 1-sigma of a changed "
               "focal length (relative to fx; bundle: also "
               "cx, cy in pixels / fx) from the adjustment's normal equations", 0.0, 1.0),

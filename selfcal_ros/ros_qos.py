@@ -17,9 +17,18 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 MODES = ("auto", "reliable", "best_effort")
 
 
+# The reader's history: a second of 30 Hz video. Fast DDS's own threads receive and acknowledge samples into it;
+# the executor only takes them, and it cannot while the calibrator's worker holds the GIL inside one GTSAM call
+# (up to ~0.3-0.9 s on a 64-keyframe window at 1242x375). With 5 (sensor-data QoS) a stall of 6 frames lost the
+# oldest. Measured, `bench/bench_load.py --seconds 300 --reliable` at 30 Hz 1242x375, the node running rounds,
+# nothing else on the 2 cores: depth 5 lost 1315 of 9000 frames before the node (14.6 %); depth 30 lost 43 and the
+# node's queue dropped 83 (1.4 % in all). Memory: at most 30 frames (42 MB of rgb8 at 1242x375) wait here.
+IMAGE_HISTORY_DEPTH = 30
+
+
 def image_qos(reliable: bool) -> QoSProfile:
-    """Keep the last 5 (like sensor-data QoS), volatile; reliable or best effort."""
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5, durability=DurabilityPolicy.VOLATILE,
+    """Keep the last IMAGE_HISTORY_DEPTH, volatile; reliable or best effort."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=IMAGE_HISTORY_DEPTH, durability=DurabilityPolicy.VOLATILE,
                       reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT)
 
 

@@ -160,6 +160,36 @@ def test_leaving_the_nominal_takes_more_sigmas_and_a_real_A_B_gain_than_refining
     assert dd.accepted, dd.reason
 
 
+def test_a_refinement_within_the_A_B_tolerance_is_taken_and_a_clearly_worse_one_is_not():
+    """Refining an accepted K, the held-out cost may be up to `refine_loss_tolerance` (0.2 %) above the published
+    K's (the A/B cannot resolve small focal changes); 0.5 % above is held. Leaving the nominal is unaffected."""
+    from selfcal_ros.core.gate import HoldReason
+
+    observed = {"fx": True, "fy": True, "cx": False, "cy": False}
+    sigma = {"fx": 2.0, "fy": 2.0, "cx": 10.0, "cy": 10.0}
+    accepted = NOMINAL.with_values({"fx": 400.0, "fy": 400.0})
+    moved = accepted.with_values({"fx": 405.0, "fy": 405.0})         # 2.5 sigmas: beyond min_change_sigmas
+    for worse, taken in ((0.001, True), (0.005, False)):
+        cost = {accepted: 0.1, moved: 0.1 * (1.0 + worse)}
+        gate = ConfidenceGate(GateConfig(), NOMINAL)
+        for _ in range(3):
+            d = gate.decide(moved, accepted, TURN, lambda c: cost[c], observed=observed, sigma_px=sigma)
+        assert d.accepted == taken, (worse, d.reason)
+        if not taken:
+            assert d.code == HoldReason.AB_FAILED and "need a gain > -0.20 %" in d.reason, d.reason
+    strict = ConfidenceGate(GateConfig(refine_loss_tolerance=0.0), NOMINAL)
+    cost = {accepted: 0.1, moved: 0.1001}
+    for _ in range(3):
+        d = strict.decide(moved, accepted, TURN, lambda c: cost[c], observed=observed, sigma_px=sigma)
+    assert d.code == HoldReason.AB_FAILED, d.reason
+    leaving = NOMINAL.with_values({"fx": NOMINAL.fx + 10.0, "fy": NOMINAL.fy + 10.0})   # 5 sigmas off the nominal
+    cost = {NOMINAL: 0.1, leaving: 0.1001}
+    gate = ConfidenceGate(GateConfig(), NOMINAL)
+    for _ in range(3):
+        d = gate.decide(leaving, NOMINAL, TURN, lambda c: cost[c], observed=observed, sigma_px=sigma)
+    assert d.code == HoldReason.AB_FAILED and "leave the nominal's fx" in d.reason, d.reason
+
+
 def test_a_candidate_far_outside_the_accepted_estimate_is_held_as_inconsistent():
     """After an accept, the gate remembers the sigma it was accepted at. A later stable candidate more than
     `max_refine_sigmas` combined sigmas away (the two estimates cannot both describe one camera: a knocked mount, a

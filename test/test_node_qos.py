@@ -73,3 +73,34 @@ def test_an_unknown_mode_is_refused():
 
     with pytest.raises(UserError, match="image_reliability"):
         check_value("image_reliability", "always")
+
+
+def test_a_second_of_frames_waits_while_the_executor_is_stalled(ros_ctx, tiny_model, tmp_path):  # noqa: F811
+    """While the worker holds the GIL inside one GTSAM call the executor takes no message; the reader's history
+    keeps what arrives meanwhile (Fast DDS's own threads receive it). 20 frames published with nobody spinning
+    must all reach the callback afterwards (the sensor-data depth of 5 kept only the last 5)."""
+    import rclpy
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import Image
+
+    from selfcal_ros.node import IMAGE_TOPIC
+    from selfcal_ros.ros_qos import IMAGE_HISTORY_DEPTH
+
+    n = 20
+    assert IMAGE_HISTORY_DEPTH >= n
+    node = in_process_node(ros_ctx, {"model_path": str(tiny_model), "device": "cpu", "net_width": 64,
+                                     "net_height": 64, "calibration_file": str(tmp_path / "cal.yaml"),
+                                     "image_reliability": "reliable"})
+    cam = rclpy.create_node("stall_camera", context=ros_ctx)
+    try:
+        pub = cam.create_publisher(Image, IMAGE_TOPIC, QoSProfile(depth=n, reliability=ReliabilityPolicy.RELIABLE))
+        _spin_until([node, cam], lambda: pub.get_subscription_count() == 1, 15, "the node subscribed")
+        img = (np.random.default_rng(1).random((48, 64, 3)) * 255).astype(np.uint8)
+        before = node.session.received
+        for i in range(n):          # nobody spins: the executor is "stalled"
+            pub.publish(image_msg(img, 10.0 + 0.1 * i))
+        _spin_until([node, cam], lambda: node.session.received >= before + n, 15, f"all {n} frames after the stall")
+        assert node.session.received == before + n
+    finally:
+        cam.destroy_node()
+        node.destroy_node()

@@ -53,6 +53,12 @@ class GateConfig:
     # two cameras or the solve broke, not a refinement. Why: after a sudden 30 px image shift (a knocked mount),
     # synthetic turns at 640x192 refined an accepted fx -2.8 % to +24.4 % (14 sigma; a 5.5 % A/B gain).
     max_refine_sigmas: float = 5.0
+    # Refining an accepted window K (no parameter leaving its nominal), the A/B may score the candidate up to this
+    # much (relative) above the published K. Why: held-out PnP re-fits absorb a small focal change, so the A/B
+    # cannot tell a 0.6 % refinement from the published K, and "any gain" kept the older, worse one. Measured
+    # (synthetic corners at 1242x375 with movers, noise and exposure, from 1.1 x f; bench/NOTES.md session 23): seed 5
+    # held fx -1.41 % for 10 rounds against candidates at -0.8 %, with held-out costs +0.05..+0.13 % above it.
+    refine_loss_tolerance: float = 0.002
 
 
 class HoldReason(str, Enum):
@@ -296,11 +302,12 @@ class ConfidenceGate:
         conf = (stab_conf * exc_conf * _squash(gain, 0.01)) ** (1.0 / 3.0)
         ab = f"held-out loss {loss_p:.5f} -> {loss_c:.5f} ({-100 * gain:+.2f} %)"
         departing = [n for n in changed if at_nominal[n]]
-        need = max(cfg.min_loss_gain, cfg.min_departure_gain) if sigma_px is not None and departing else \
-            cfg.min_loss_gain
+        need = cfg.min_loss_gain
+        if sigma_px is not None:
+            need = max(need, cfg.min_departure_gain) if departing else need - cfg.refine_loss_tolerance
         if not math.isfinite(loss_c) or gain <= need:
             leaving = f" to leave the nominal's {', '.join(departing)}" if need > cfg.min_loss_gain else ""
-            return hold(HoldReason.AB_FAILED, f"hold: A/B test failed, {ab}, need a gain > {100 * need:.2f} %"
+            return hold(HoldReason.AB_FAILED, f"hold: A/B test failed, {ab}, need a gain > {100 * need:+.2f} %"
                         f"{leaving}", conf, loss_candidate=loss_c, loss_published=loss_p, spread=spread)
         if sigma_px is not None:
             self.accepted_sigma.update({n: sigma_px[n] for n in changed if n in sigma_px})

@@ -2,10 +2,10 @@
 
 Why: pyramidal LK matches a translated square window from the previous keyframe. Near points, the road and
 large flows deform that window (scale, shear), so LK settles off the true point; measured against the
-renderer's truth (corner, 1242x375, movers, noise, exposure): median 0.28 px, 0.51 px at a track age of 7
-keyframes, and not drift (LK re-run from the birth frame errs alike). Fitting the birth patch with an affine warp
-and a gain and offset (Shi-Tomasi's "good features" monitoring, as Gauss-Newton over all tracks at once) brings
-that to 0.10 px (0.13 px at age 7).
+renderer's truth (corner, 1242x375, movers, noise, exposure), and not drift (LK re-run from the birth frame errs
+alike). Fitting the birth patch with an affine warp and a gain and offset (Shi-Tomasi's "good features"
+monitoring, as Gauss-Newton over all tracks at once) takes the median error of observations 4+ keyframes old
+from 0.35 to 0.20 px (test_affine_klt, corner seed 5; bench/NOTES.md "Session 22").
 
 Pure numpy + OpenCV; all tracks are solved in one batch of cv2.remap calls.
 """

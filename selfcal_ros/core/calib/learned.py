@@ -122,8 +122,9 @@ def learned_sigma(history: list[float], floor: float, settle: float) -> tuple[fl
     by the depth and pose nets as much as it is noisy; `floor` is the accuracy the learned path is trusted to
     (its measured error). Settled: at least 3 rounds, the last 3 within `settle` (relative) of each other. Why:
     Adam's steps have a fixed size, so a focal whose steps agree in sign moves at ~1-2.4 % a round wherever the
-    loss's minimum is, and where it stands then says only which way the gradient points (measured, corner seed 6:
-    +1 % a round to +35 % while the window's focal stayed within 0.3 %). Before 3 rounds the sigma is infinite."""
+    loss's minimum is, and where it stands then says only which way the gradient points (measured, corner seed 6
+    from -10 %: ~1 % a round to +13 % while the window's candidate stayed within +1.0..+1.5 %). Before 3 rounds the
+    sigma is infinite."""
     if len(history) < 3:
         return math.inf, False
     recent = np.asarray(history[-3:])

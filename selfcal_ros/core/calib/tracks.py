@@ -69,8 +69,8 @@ class TrackerConfig:
     lk_reference_width: int = 1242
     # Affine refinement against the birth template where LK's window side is at least this (>= ~890 px wide at the
     # reference 21 px). Why not below: at 640x192 (an 11 px window) it changed nothing measurable (window alone,
-    # turns seeds 0-2) while costing the fit; at 1242x375 it took the tracks' median error from 0.28 to 0.10 px
-    # (bench/NOTES.md "Session 21"). 0 = never.
+    # turns seeds 0-2) while costing the fit; at 1242x375 it took the median error of observations 4+ keyframes
+    # old from 0.35 to 0.20 px (test_affine_klt; bench/NOTES.md "Session 22"). 0 = never.
     affine_min_side: int = 15
     # max_track_age where the refinement runs: anchored to its birth template, a track drifts less with age, and a
     # longer track sees more rotation. Measured, window alone (bench/NOTES.md "Session 22"), realistic corners
