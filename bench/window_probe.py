@@ -49,7 +49,10 @@ def main() -> int:
     ap.add_argument("--rotate", type=float, default=None, metavar="YAW",
                     help="synthetic frames through the same +-YAW deg turn as --kitti-rotated")
     ap.add_argument("--no-crop", action="store_true", help="with --kitti-rotated: keep the black border")
-    ap.add_argument("--lens", default=None, metavar="K1,K2", help="synthetic frames through a plumb_bob lens")
+    ap.add_argument("--lens", default=None, metavar="K1,K2[,P1,P2,K3]",
+                    help="synthetic frames through a plumb_bob lens")
+    ap.add_argument("--fx-ratio", type=float, default=None, metavar="R",
+                    help="synthetic: true focal R x width (KITTI raw's 0.69 keeps its k3 lens unfolded)")
     ap.add_argument("--movers", type=int, default=0, help="synthetic: independently moving vehicles")
     ap.add_argument("--noise", type=float, default=0.0, help="synthetic: sensor noise, grey levels")
     ap.add_argument("--exposure", type=float, default=0.0, help="synthetic: exposure changes, relative")
@@ -58,7 +61,8 @@ def main() -> int:
     ap.add_argument("--hold-k", action="store_true",
                     help="hold K at the start (nothing free): does the trajectory itself hold together?")
     a = ap.parse_args()
-    lens = (LensDistortion("plumb_bob", (*map(float, a.lens.split(",")), 0.0, 0.0, 0.0)) if a.lens else None)
+    d = [float(x) for x in a.lens.split(",")] if a.lens else []
+    lens = LensDistortion("plumb_bob", tuple(d + [0.0] * (5 - len(d)))) if a.lens else None
     if a.kitti_rotated is not None:
         from bench_kitti_rotated import rotated_frames
 
@@ -71,8 +75,9 @@ def main() -> int:
         H, W = images[0].shape[:2]
         truth = PinholeCamera(W, H, 721.5377, 721.5377, 609.5593, 172.8540)
     else:
+        f = {} if a.fx_ratio is None else {"fx": a.fx_ratio * a.W, "fy": a.fx_ratio * a.W}
         seq = generate(a.motion, a.N, a.seed, a.W, a.H, distortion=lens, movers=a.movers, noise=a.noise,
-                       exposure=a.exposure)
+                       exposure=a.exposure, **f)
         images, K, W, H = seq.images, seq.K, a.W, a.H
         if a.rotate is not None:
             from bench_kitti_rotated import rotate_frames

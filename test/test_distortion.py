@@ -118,18 +118,20 @@ def test_exact_tracks_through_a_lens_give_back_the_true_K_only_when_the_lens_is_
     assert abs(c.fx / K[0, 0] - 1) > 0.2, c
 
 
+KITTI_RAW_D = [-0.3691481, 0.1968681, 0.001353473, 0.0005677587, -0.06770705]   # calib_cam_to_cam D_02
+
+
 @pytest.mark.parametrize("info, rounds, tol", [
-    ({"distortion_model": "plumb_bob", "d": [-0.3691481, 0.1968681, 0.001353473, 0.0005677587, -0.06770705]}, 8,
-     5e-3),
-    (RATIONAL, 3, 5e-4)], ids=["kitti_k3", "rational_polynomial"])
+    ({"distortion_model": "plumb_bob", "d": KITTI_RAW_D}, 6, 5e-3),
+    (RATIONAL, 4, 5e-4)], ids=["kitti_k3", "rational_polynomial"])
 def test_exact_tracks_through_a_k3_or_rational_lens_give_back_the_true_K(info, rounds, tol):
     """Lenses Cal3DS2 cannot hold: KITTI's raw camera 2 D (k3 -0.068) and an 8-coefficient rational lens. The
     window holds their two-term stand-in and adds the remainder per observation; from fx +15 %, cx -12, cy +4 px
-    the rounds converge to the truth (measured: KITTI's lens 7.5, 4.2, 2.5, 1.5 % ... about 0.6x a round; the
-    rational lens 10x a round)."""
+    the rounds converge to the truth. Measured, fx after rounds 1-6: KITTI's lens +6.5 / +3.2 / +1.6 / +0.77 /
+    +0.38 / +0.19 % (fitted to 1.05 x the rim: +7.5 / +4.2 / +2.5 / +1.5 / +0.87 / +0.52 %); the rational lens
+    +1.3 / +0.33 / +0.08 / +0.02 %."""
     from selfcal_ros.core.calib.tracks import FrameTracks, WindowTracker
     from selfcal_ros.core.calib.window_ba import CalKind, WindowBundle, WindowConfig
-    from selfcal_ros.core.cameras.distorted import rim_radius
     from test_window import _exact_tracks
 
     seq = generate("turns", 30, 0, 640, 192)
@@ -139,12 +141,31 @@ def test_exact_tracks_through_a_k3_or_rational_lens_give_back_the_true_K(info, r
     raw = WindowTracker(window=64)
     for f in _exact_tracks(seq, 0.0, np.random.default_rng(0)).frames:
         raw.frames.append(FrameTracks(f.kf, f.stamp, f.ids, lens.distort(f.pts, K).astype(np.float32)))
-    ba = WindowBundle(start, WindowConfig(iterations=40), kind=CalKind(lens, False, 1.05 * rim_radius(start, lens)))
+    ba = WindowBundle(start, WindowConfig(iterations=40), kind=CalKind.fitted(lens, False, start))
     for _ in range(rounds):
         r = ba.solve(raw, lambda kf, pts: np.full(len(pts), 15.0), {f.kf for f in raw.frames})
         assert r.ok, r.reason
     c = r.camera
     assert abs(c.fx / K[0, 0] - 1) < tol and abs(c.cx - K[0, 2]) < 400 * tol and abs(c.cy - K[1, 2]) < 400 * tol, c
+
+
+def test_the_stand_in_is_fitted_past_the_rim_but_never_past_the_lens_fold():
+    """A solve from a wrong focal sees the tracks at other radii than the start K says, so a k3 lens' two-term
+    stand-in is fitted out to 1.5 x the rim radius at the start; but not past the radius where the lens folds
+    over (KITTI's raw lens: r x factor(r^2) peaks at r = 1.21, and beyond it the polynomial is no lens)."""
+    from selfcal_ros.core.calib.window_ba import LENS_FIT_MARGIN, CalKind
+    from selfcal_ros.core.cameras.distorted import rim_radius
+
+    kitti = LensDistortion("plumb_bob", tuple(KITTI_RAW_D))
+    fold = kitti.fold_radius()
+    g = lambda r: r * kitti.radial(r * r)
+    assert 1.2 < fold < 1.22 and g(fold - 0.01) < g(fold) > g(fold + 0.01), fold
+    assert LensDistortion("plumb_bob", (-0.28, 0.07, 0.0, 0.0, 0.0)).fold_radius() == 3.0    # never folds
+    long = PinholeCamera(640, 192, 1.3 * 0.69 * 640, 1.3 * 0.69 * 640, 319.5, 95.5)   # a start 30 % long
+    assert CalKind.fitted(kitti, False, long).r_max == pytest.approx(LENS_FIT_MARGIN * rim_radius(long, kitti))
+    true = PinholeCamera(640, 192, 0.69 * 640, 0.69 * 640, 319.5, 95.5)     # KITTI raw's focal-to-width ratio
+    assert LENS_FIT_MARGIN * rim_radius(true, kitti) > fold and CalKind.fitted(kitti, False, true).r_max == fold
+    assert CalKind.fitted(None, False, true).lens is None
 
 
 def test_replay_of_a_distorted_bag_with_D_held_recalibrates_K(tmp_path):

@@ -29,7 +29,7 @@ from gtsam.symbol_shorthand import K as KEY_K, L, X
 from selfcal_ros.core.calib.quiet import silenced
 from selfcal_ros.core.calib.tracks import FrameTracks, WindowTracker
 from selfcal_ros.core.cameras.pinhole import PinholeCamera
-from selfcal_ros.core.cameras.distorted import LENS_PARAMS, LensDistortion
+from selfcal_ros.core.cameras.distorted import LENS_PARAMS, LensDistortion, rim_radius
 
 DepthAt = Callable[[int, np.ndarray], np.ndarray]   # (keyframe, (N, 2) tracking pixels) -> (N,) depth, NaN unknown
 PARAMS = ("fx", "fy", "cx", "cy")
@@ -143,6 +143,16 @@ def _optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, iteration
     return opt.values()
 
 
+# How far past the image rim (at the start K) the stand-in of a k3 / rational lens is fitted. Why: a solve from a
+# wrong focal places the tracks at other radii, where a fit that ends at the rim is extrapolated, and the
+# correction held during the solve is then pixels off. Measured on exact tracks through KITTI's raw lens (turns
+# seed 5, 640x192, from 1.15 x f, five solves): fitted to 1.05 x the rim, fx +22.0 / +12.9 / +8.9 / +6.8 / +5.0 %;
+# to 1.5 x, capped at the fold (1.21), +4.4 / +1.4 / +0.40 / +0.10 / +0.02 %. The window alone, KLT tracks, 60
+# frames: seeds 5 / 6 / 7 ended at +0.47 / +0.37 / -0.05 % and seed 22 at 1242x375 at -0.98 % (fitted to the rim:
+# +8.7 % on seed 5).
+LENS_FIT_MARGIN = 1.5
+
+
 @dataclass(frozen=True)
 class CalKind:
     """The calibration variable of the window: GTSAM's Cal3_S2 for an undistorted image, Cal3DS2 (fx, fy, s, u0,
@@ -152,7 +162,16 @@ class CalKind:
     undistortion at a guessed K converged at ~5 % a round from 15 % off, measured on synthetic turns)."""
     lens: LensDistortion | None = None
     refine: bool = False
-    r_max: float = 1.2      # normalised radius of the image rim: where the stand-in of a k3 / rational lens is fitted
+    r_max: float = 1.2      # normalised radius out to which the stand-in of a k3 / rational lens is fitted
+
+    @classmethod
+    def fitted(cls, lens: LensDistortion | None, refine: bool, start: PinholeCamera) -> CalKind:
+        """The kind for a solve from `start`: a k3 / rational lens' stand-in fitted out to LENS_FIT_MARGIN x the
+        rim radius at the start's K, at most to where the lens folds over (LensDistortion.fold_radius)."""
+        if lens is None:
+            return cls(None, refine)
+        # the fold first: past it the rim's undistortion does not converge (NaN), and min keeps its first argument
+        return cls(lens, refine, min(lens.fold_radius(), LENS_FIT_MARGIN * rim_radius(start, lens)))
 
     @property
     def stand_in(self) -> LensDistortion | None:

@@ -22,7 +22,7 @@ import torch
 from selfcal_ros.core.calib.tracks import TrackerConfig, WindowTracker
 from selfcal_ros.core.calib.window_ba import PARAMS, CalKind, WindowBundle, WindowConfig, WindowResult
 from selfcal_ros.core.cameras.pinhole import PinholeCamera
-from selfcal_ros.core.cameras.distorted import LENS_PARAMS, NO_LENS, DistortedPinhole, LensDistortion, rim_radius
+from selfcal_ros.core.cameras.distorted import LENS_PARAMS, NO_LENS, DistortedPinhole, LensDistortion
 from selfcal_ros.core.keyframes import Keyframe
 
 DepthBatch = Callable[[torch.Tensor], torch.Tensor]   # (B, 3, h, w) [0, 1] -> (B, 1, h, w) z-depth
@@ -111,8 +111,7 @@ class WindowEstimator:
     def _kind(self, start: PinholeCamera) -> CalKind:
         """The calibration variable a solve from `start` uses: its lens when refined, else the held one."""
         lens = (start.lens or self.distortion or NO_LENS) if self.refine_distortion else self.distortion
-        r_max = 1.05 * rim_radius(start.pinhole, lens) if lens is not None else 1.0
-        return CalKind(lens, self.refine_distortion, r_max)
+        return CalKind.fitted(lens, self.refine_distortion, start.pinhole)
 
     def restart_from(self, camera: PinholeCamera) -> None:
         """The next solve starts K (and a refined lens) from `camera`; tracks, poses and points are kept."""

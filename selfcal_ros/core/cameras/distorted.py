@@ -90,6 +90,14 @@ class LensDistortion:
             return num
         return num / (1 + r2 * (c[5] + r2 * (c[6] + r2 * c[7])))
 
+    def fold_radius(self, limit: float = 3.0) -> float:
+        """The normalised radius where the radial map folds over: where r x factor(r^2) stops growing (KITTI raw
+        camera 2's k3 lens: 1.21), or `limit` when it grows all the way there. Beyond it the polynomial no longer
+        describes a lens (a raw radius there has two preimages)."""
+        r = np.linspace(0.0, limit, 3001)
+        down = np.nonzero(np.diff(r * self.radial(r * r)) <= 0.0)[0]
+        return float(r[down[0]]) if len(down) else limit
+
     def two_term(self, r_max: float) -> LensDistortion:
         """The plumb_bob lens with only k1, k2 (p1, p2 kept) whose radial factor is closest to this one's over
         normalised radii up to r_max, by the pixel displacement (r x factor) in least squares: what GTSAM's
