@@ -58,9 +58,15 @@ def main() -> int:
     ap.add_argument("--exposure", type=float, default=0.0, help="synthetic: exposure changes, relative")
     ap.add_argument("--refine", type=float, default=None, metavar="SCALE",
                     help="with --lens: refine k1, k2 from SCALE x the true ones (else D is held at the truth)")
+    ap.add_argument("--aligned-mips", action="store_true",
+                    help="synthetic: render with the mip levels centred on each other (track_truth.aligned_mips)")
     ap.add_argument("--hold-k", action="store_true",
                     help="hold K at the start (nothing free): does the trajectory itself hold together?")
     a = ap.parse_args()
+    if a.aligned_mips:
+        from track_truth import aligned_mips
+
+        aligned_mips()
     d = [float(x) for x in a.lens.split(",")] if a.lens else []
     lens = LensDistortion("plumb_bob", tuple(d + [0.0] * (5 - len(d)))) if a.lens else None
     if a.kitti_rotated is not None:

@@ -1,0 +1,145 @@
+"""The window tracker's observations against the renderer's truth, by track age (a diagnostic, not a benchmark).
+
+Every frame of one synthetic sequence goes through a WindowEstimator (rounds every 3 keyframes from the true K, so
+that the tracker's epipolar and outlier rejections run as in a replay). At the end, each surviving track's birth
+pixel is lifted with the rendered depth (only where the depth is smooth within 1 % around it) and projected into
+every later keyframe with the true poses and K. Per age (keyframes since birth): the median |error|, the mean
+error vector, and the least-squares scale of the error against the offset from the principal point (a scale-like
+error there is what a focal length absorbs).
+
+--aligned-mips renders with the texture's mip levels centred on each other (see `aligned_mips`): the
+renderer's own sampling, not the tracker, then moves no texture between frames.
+
+    python bench/track_truth.py [--motion turns] [--seed 21] [--W 1242] [--H 375] [--N 60] [--aligned-mips]
+                                [--affine-min-side S] [--out F]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def aligned_mips() -> None:
+    """Patch the synthetic texture atlas so that level l samples at (u + 0.5) 2^-l - 0.5 (texel centres aligned
+    across levels), for pinhole cameras too. The renderer samples pinhole scenes at u 2^-l, which places each
+    level (2^l - 1) / 2 level-0 texels off the one below it: a surface whose level of detail changes between
+    frames (it nears the camera) has its texture slide across it by up to half a pixel."""
+    from selfcal_ros.data import texture
+
+    sample = texture.TextureAtlas.sample
+    texture.TextureAtlas.sample = (lambda self, tex, u, v, lod, centred=False:     # noqa: E731 (a patch)
+                                   sample(self, tex, u, v, lod, True))
+
+
+def track_errors(seq, affine_min_side: int | None = None) -> np.ndarray:
+    """(M, 7) rows (track id, keyframe, age, tracked x, y, true x, y) in image pixels, for every observation after
+    its track's birth whose birth depth is smooth."""
+    from selfcal_ros.core.calib.tracks import TrackerConfig, WindowTracker
+    from selfcal_ros.core.calib.window_estimator import WindowEstimator
+    from selfcal_ros.core.cameras.pinhole import PinholeCamera
+    from selfcal_ros.core.keyframes import Keyframe
+
+    K, W, H = seq.K, seq.width, seq.height
+    truth = PinholeCamera(W, H, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+    est = WindowEstimator()
+    if affine_min_side is not None:
+        est.tracker = WindowTracker(TrackerConfig(affine_min_side=affine_min_side), est.window)
+
+    def depth(x: torch.Tensor) -> torch.Tensor:
+        return torch.full((len(x), 1, x.shape[2], x.shape[3]), 15.0)
+
+    for i, im in enumerate(seq.images):
+        net = torch.from_numpy(cv2.resize(im, (320, 96))).permute(2, 0, 1).float() / 255
+        est.push(Keyframe(i, 0.1 * i, net, grey=cv2.cvtColor(im, cv2.COLOR_RGB2GRAY)))
+        if (i >= 4 and i % 3 == 2) or i == len(seq.images) - 1:
+            est.run_round(truth, depth)
+    tracker = est.tracker
+    scale = W / est.track_size[1]            # tracking pixels -> image pixels
+    seen: dict[int, list[tuple[int, np.ndarray]]] = {}
+    for f in tracker.frames:
+        for tid, p in zip(f.ids.tolist(), f.pts):
+            if tid not in tracker.rejected:
+                seen.setdefault(tid, []).append((f.kf, p.astype(np.float64) * scale))
+    Ki, rows = np.linalg.inv(K), []
+    for tid, obs in seen.items():
+        born, (x, y) = obs[0]
+        xi, yi = int(np.floor(x)), int(np.floor(y))
+        if len(obs) < 2 or not (1 <= xi < W - 2 and 1 <= yi < H - 2):
+            continue
+        d = seq.depth[born]
+        patch = d[yi - 1:yi + 3, xi - 1:xi + 3]
+        if patch.max() / patch.min() > 1.01:          # a depth edge: the birth point's depth is not known
+            continue
+        ax, ay = x - xi, y - yi
+        z = (d[yi, xi] * (1 - ax) * (1 - ay) + d[yi, xi + 1] * ax * (1 - ay) + d[yi + 1, xi] * (1 - ax) * ay
+             + d[yi + 1, xi + 1] * ax * ay)
+        Xw = seq.poses[born][:3, :3] @ (z * Ki @ np.array([x, y, 1.0])) + seq.poses[born][:3, 3]
+        for kf, p in obs[1:]:
+            T = seq.poses[kf]
+            q = K @ (T[:3, :3].T @ (Xw - T[:3, 3]))
+            rows.append((tid, kf, kf - born, p[0], p[1], q[0] / q[2], q[1] / q[2]))
+    return np.array(rows)
+
+
+def by_age(rows: np.ndarray, K: np.ndarray, max_age: int = 11) -> list[dict]:
+    """Per age: n, median |error|, mean error (x, y), and the scale of the error against the offset from the
+    principal point, in x and in y (LS fit e = s * offset; px per px)."""
+    e = rows[:, 3:5] - rows[:, 5:7]
+    age = rows[:, 2].astype(int)
+    off = rows[:, 5:7] - K[:2, 2]
+    ok = np.linalg.norm(e, axis=1) < 2.0             # beyond: a mistracked corner, not the bias looked for
+    out = []
+    for a in range(1, max_age + 1):
+        m = ok & (age == a)
+        if m.sum() < 20:
+            break
+        s = (e[m] * off[m]).sum(0) / (off[m] ** 2).sum(0)
+        out.append({"age": a, "n": int(m.sum()), "median_abs_px": round(float(np.median(np.linalg.norm(e[m], axis=1))), 3),
+                    "mean_px": [round(float(v), 3) for v in e[m].mean(0)],
+                    "scale_x_1e3": round(1e3 * float(s[0]), 3), "scale_y_1e3": round(1e3 * float(s[1]), 3)})
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--motion", default="turns")
+    ap.add_argument("--seed", type=int, default=21)
+    ap.add_argument("--W", type=int, default=1242)
+    ap.add_argument("--H", type=int, default=375)
+    ap.add_argument("--N", type=int, default=60)
+    ap.add_argument("--aligned-mips", action="store_true", help="render with the mip levels centred (aligned_mips)")
+    ap.add_argument("--affine-min-side", type=int, default=None, help="TrackerConfig.affine_min_side")
+    ap.add_argument("--out", default=None, help="append the result as a JSON line to this file")
+    a = ap.parse_args()
+    if a.aligned_mips:
+        aligned_mips()
+    from selfcal_ros.data.synthetic import generate
+
+    seq = generate(a.motion, a.N, a.seed, a.W, a.H)
+    rows = track_errors(seq, a.affine_min_side)
+    table = by_age(rows, seq.K)
+    e = rows[:, 3:5] - rows[:, 5:7]
+    print(f"{len(rows)} observations, median |error| {np.median(np.linalg.norm(e, axis=1)):.3f} px")
+    for r in table:
+        print(json.dumps(r))
+    if a.out:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
+        doc = {"commit": commit, "command": "python bench/track_truth.py " + " ".join(sys.argv[1:]),
+               "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "by_age": table}
+        with open(a.out, "a") as f:
+            f.write(json.dumps(doc) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
