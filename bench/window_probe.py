@@ -43,6 +43,7 @@ def main() -> int:
     ap.add_argument("--affine-age", type=int, default=12, help="TrackerConfig.affine_track_age")
     ap.add_argument("--no-affine", action="store_true", help="LK alone (TrackerConfig.affine_min_side 0)")
     ap.add_argument("--corners", type=int, default=600, help="TrackerConfig.max_corners")
+    ap.add_argument("--fb-px", type=float, default=TrackerConfig.fb_px, help="TrackerConfig.fb_px")
     ap.add_argument("--kitti", action="store_true", help="the shared real KITTI frames instead (truth P_rect_02)")
     ap.add_argument("--kitti-rotated", type=float, default=None, metavar="YAW",
                     help="the shared real KITTI frames through a +-YAW deg turn (bench_kitti_rotated.py)")
@@ -95,7 +96,7 @@ def main() -> int:
     est = WindowEstimator(distortion=lens, refine_distortion=a.refine is not None)
     if a.refine is not None:
         start = DistortedPinhole.of(start, lens.with_radial(a.refine * lens.coeffs[0], a.refine * lens.coeffs[1]))
-    tracking = TrackerConfig(max_track_age=a.track_age, max_corners=a.corners, affine_track_age=a.affine_age,
+    tracking = TrackerConfig(max_track_age=a.track_age, max_corners=a.corners, affine_track_age=a.affine_age, fb_px=a.fb_px,
                              affine_min_side=0 if a.no_affine else TrackerConfig.affine_min_side)
     est.tracker = WindowTracker(tracking, est.window)
 
