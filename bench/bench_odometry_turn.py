@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 import tempfile
@@ -31,7 +30,7 @@ REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 sys.path.insert(0, str(REPO / "bench"))
 from bench_starts import STARTS  # noqa: E402
-from measure import cpu_model  # noqa: E402
+from measure import write_results  # noqa: E402
 
 SIZE = (1241, 376)
 K_ODOMETRY = {"fx": 718.856, "fy": 718.856, "cx": 607.1928, "cy": 185.2157}   # calib.txt P0 of sequences 00-02
@@ -100,16 +99,11 @@ def main() -> int:
                                    / K_ODOMETRY["fx"], 3),
             "cx_spread_px": round(max(f["cx"] for f in finals) - min(f["cx"] for f in finals), 2)}
     fx = [abs(r["error"]["fx_pct"]) for r in rows]
-    commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
-    doc = {"commit": commit, "command": "python bench/bench_odometry_turn.py " + " ".join(sys.argv[1:]),
-           "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "machine": cpu_model(),
-           "loadavg": os.getloadavg(), "size": list(SIZE), "truth": K_ODOMETRY, "realism": REALISM,
-           "summary": {"median_abs_fx_pct": round(float(np.median(fx)), 3), "max_abs_fx_pct": round(max(fx), 3),
-                       "within_1pct": sum(v <= 1.0 for v in fx), "runs": len(fx),
-                       "never_worse": all(r["never_worse"] for r in rows), "per_seed": per_seed},
-           "rows": rows}
-    Path(args.out).write_text(json.dumps(doc, indent=1) + "\n")
-    print(f"wrote {args.out}")
+    write_results(args.out, "bench/bench_odometry_turn.py", size=list(SIZE), truth=K_ODOMETRY, realism=REALISM,
+                  summary={"median_abs_fx_pct": round(float(np.median(fx)), 3), "max_abs_fx_pct": round(max(fx), 3),
+                           "within_1pct": sum(v <= 1.0 for v in fx), "runs": len(fx),
+                           "never_worse": all(r["never_worse"] for r in rows), "per_seed": per_seed},
+                  rows=rows)
     return 0
 
 

@@ -18,62 +18,16 @@ from __future__ import annotations
 import argparse
 import copy
 import json
-import subprocess
 import sys
-import time
 from pathlib import Path
 
-import cv2
 import numpy as np
-import torch
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "bench"))
 import bench_odometry_turn as odo  # noqa: E402
-
-
-def pipeline_tracks(seq):
-    """The WindowEstimator's tracker after the whole sequence (rounds from the true K)."""
-    from selfcal_ros.core.calib.window_estimator import WindowEstimator
-    from selfcal_ros.core.cameras.pinhole import PinholeCamera
-    from selfcal_ros.core.keyframes import Keyframe
-
-    K, W, H = seq.K, seq.width, seq.height
-    truth = PinholeCamera(W, H, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
-    est = WindowEstimator()
-
-    def depth(x: torch.Tensor) -> torch.Tensor:
-        return torch.full((len(x), 1, x.shape[2], x.shape[3]), 15.0)
-
-    for i, im in enumerate(seq.images):
-        net = torch.from_numpy(cv2.resize(im, (320, 96))).permute(2, 0, 1).float() / 255
-        est.push(Keyframe(i, 0.1 * i, net, grey=cv2.cvtColor(im, cv2.COLOR_RGB2GRAY)))
-        if (i >= 4 and i % 5 == 4) or i == len(seq.images) - 1:
-            est.run_round(truth, depth)
-    return est.tracker
-
-
-def birth_points(seq, tracker) -> dict[int, np.ndarray]:
-    """track id -> (3,) world point of its birth pixel at the rendered depth, where that depth is smooth."""
-    K, W, H = seq.K, seq.width, seq.height
-    Ki, first, out = np.linalg.inv(K), {}, {}
-    for f in tracker.frames:
-        for tid, p in zip(f.ids.tolist(), f.pts):
-            first.setdefault(tid, (f.kf, p.astype(np.float64)))
-    for tid, (kf, (x, y)) in first.items():
-        xi, yi = int(np.floor(x)), int(np.floor(y))
-        if not (1 <= xi < W - 2 and 1 <= yi < H - 2):
-            continue
-        d = seq.depth[kf]
-        patch = d[yi - 1:yi + 3, xi - 1:xi + 3]
-        if patch.max() / patch.min() > 1.01:
-            continue
-        ax, ay = x - xi, y - yi
-        z = (d[yi, xi] * (1 - ax) * (1 - ay) + d[yi, xi + 1] * ax * (1 - ay) + d[yi + 1, xi] * (1 - ax) * ay
-             + d[yi + 1, xi + 1] * ax * ay)
-        T = seq.poses[kf]
-        out[tid] = T[:3, :3] @ (z * Ki @ np.array([x, y, 1.0])) + T[:3, 3]
-    return out
+from measure import results_header  # noqa: E402
+from track_truth import birth_points, pipeline_tracks  # noqa: E402
 
 
 def swapped(seq, tracker, points: dict[int, np.ndarray], keep_error=None):
@@ -130,7 +84,7 @@ def main() -> int:
     from selfcal_ros.data.synthetic import generate
 
     seq = generate("corner", 51, a.seed, *odo.SIZE, **odo.K_ODOMETRY, **(odo.REALISM if a.realism else {}))
-    tracker = pipeline_tracks(seq)
+    tracker = pipeline_tracks(seq, 5)
     points = birth_points(seq, tracker)
     rows = {"tracked": solve(seq, tracker), "exact": solve(seq, swapped(seq, tracker, points)),
             f"exact + errors < {a.cut} px": solve(seq, swapped(seq, tracker, points, lambda e: e < a.cut)),
@@ -142,12 +96,9 @@ def main() -> int:
     for name, r in rows.items():
         print(f"{name:32s} {json.dumps(r)}", flush=True)
     if a.out:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
-        doc = {"commit": commit, "command": "python bench/track_tail.py " + " ".join(sys.argv[1:]),
-               "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "known_birth_tracks": len(points),
-               "variants": rows}
         with open(a.out, "a") as f:
-            f.write(json.dumps(doc) + "\n")
+            f.write(json.dumps({**results_header("bench/track_tail.py"), "known_birth_tracks": len(points),
+                                "variants": rows}) + "\n")
     return 0
 
 

@@ -17,9 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
-import time
 from pathlib import Path
 
 import cv2
@@ -27,6 +25,8 @@ import numpy as np
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "bench"))
+from measure import results_header  # noqa: E402
 
 
 def aligned_mips() -> None:
@@ -41,9 +41,9 @@ def aligned_mips() -> None:
                                    sample(self, tex, u, v, lod, True))
 
 
-def track_errors(seq, affine_min_side: int | None = None) -> np.ndarray:
-    """(M, 7) rows (track id, keyframe, age, tracked x, y, true x, y) in image pixels, for every observation after
-    its track's birth whose birth depth is smooth."""
+def pipeline_tracks(seq, every: int, affine_min_side: int | None = None):
+    """The WindowEstimator's tracker after the whole sequence, with a round from the true K every `every`
+    keyframes (so that its epipolar and outlier rejections run as in a replay)."""
     from selfcal_ros.core.calib.tracks import TrackerConfig, WindowTracker
     from selfcal_ros.core.calib.window_estimator import WindowEstimator
     from selfcal_ros.core.cameras.pinhole import PinholeCamera
@@ -61,32 +61,52 @@ def track_errors(seq, affine_min_side: int | None = None) -> np.ndarray:
     for i, im in enumerate(seq.images):
         net = torch.from_numpy(cv2.resize(im, (320, 96))).permute(2, 0, 1).float() / 255
         est.push(Keyframe(i, 0.1 * i, net, grey=cv2.cvtColor(im, cv2.COLOR_RGB2GRAY)))
-        if (i >= 4 and i % 3 == 2) or i == len(seq.images) - 1:
+        if (i >= 4 and i % every == every - 1) or i == len(seq.images) - 1:
             est.run_round(truth, depth)
-    tracker = est.tracker
-    scale = W / est.track_size[1]            # tracking pixels -> image pixels
-    seen: dict[int, list[tuple[int, np.ndarray]]] = {}
+    assert est.track_size[1] == W, "tracking at the image size (track_max_width)"
+    return est.tracker
+
+
+def birth_points(seq, tracker) -> dict[int, np.ndarray]:
+    """track id -> (3,) world point of its first observation lifted with the rendered depth, for the tracks whose
+    depth is smooth within 1 % around that pixel (elsewhere it sits on a depth edge and is not known)."""
+    K, W, H = seq.K, seq.width, seq.height
+    Ki, first, out = np.linalg.inv(K), {}, {}
     for f in tracker.frames:
         for tid, p in zip(f.ids.tolist(), f.pts):
-            if tid not in tracker.rejected:
-                seen.setdefault(tid, []).append((f.kf, p.astype(np.float64) * scale))
-    Ki, rows = np.linalg.inv(K), []
-    for tid, obs in seen.items():
-        born, (x, y) = obs[0]
+            first.setdefault(tid, (f.kf, p.astype(np.float64)))
+    for tid, (kf, (x, y)) in first.items():
         xi, yi = int(np.floor(x)), int(np.floor(y))
-        if len(obs) < 2 or not (1 <= xi < W - 2 and 1 <= yi < H - 2):
+        if not (1 <= xi < W - 2 and 1 <= yi < H - 2):
             continue
-        d = seq.depth[born]
+        d = seq.depth[kf]
         patch = d[yi - 1:yi + 3, xi - 1:xi + 3]
-        if patch.max() / patch.min() > 1.01:          # a depth edge: the birth point's depth is not known
+        if patch.max() / patch.min() > 1.01:
             continue
         ax, ay = x - xi, y - yi
         z = (d[yi, xi] * (1 - ax) * (1 - ay) + d[yi, xi + 1] * ax * (1 - ay) + d[yi + 1, xi] * (1 - ax) * ay
              + d[yi + 1, xi + 1] * ax * ay)
-        Xw = seq.poses[born][:3, :3] @ (z * Ki @ np.array([x, y, 1.0])) + seq.poses[born][:3, 3]
+        T = seq.poses[kf]
+        out[tid] = T[:3, :3] @ (z * Ki @ np.array([x, y, 1.0])) + T[:3, 3]
+    return out
+
+
+def track_errors(seq, affine_min_side: int | None = None) -> np.ndarray:
+    """(M, 7) rows (track id, keyframe, age, tracked x, y, true x, y) in image pixels, for every observation after
+    its track's birth, of the tracks not rejected whose birth depth is known (birth_points)."""
+    tracker = pipeline_tracks(seq, 3, affine_min_side)
+    points = birth_points(seq, tracker)
+    seen: dict[int, list[tuple[int, np.ndarray]]] = {}
+    for f in tracker.frames:
+        for tid, p in zip(f.ids.tolist(), f.pts):
+            if tid not in tracker.rejected and tid in points:
+                seen.setdefault(tid, []).append((f.kf, p.astype(np.float64)))
+    rows = []
+    for tid, obs in seen.items():
+        born = obs[0][0]
         for kf, p in obs[1:]:
             T = seq.poses[kf]
-            q = K @ (T[:3, :3].T @ (Xw - T[:3, 3]))
+            q = seq.K @ (T[:3, :3].T @ (points[tid] - T[:3, 3]))
             rows.append((tid, kf, kf - born, p[0], p[1], q[0] / q[2], q[1] / q[2]))
     return np.array(rows)
 
@@ -133,11 +153,8 @@ def main() -> int:
     for r in table:
         print(json.dumps(r))
     if a.out:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
-        doc = {"commit": commit, "command": "python bench/track_truth.py " + " ".join(sys.argv[1:]),
-               "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "by_age": table}
         with open(a.out, "a") as f:
-            f.write(json.dumps(doc) + "\n")
+            f.write(json.dumps({**results_header("bench/track_truth.py"), "by_age": table}) + "\n")
     return 0
 
 

@@ -19,6 +19,7 @@ import cv2
 import torch
 
 from selfcal_ros.core.calib.tracks import TrackerConfig, WindowTracker
+from selfcal_ros.core.calib.window_ba import WindowConfig
 from selfcal_ros.core.calib.window_estimator import NoEvidence, WindowEstimator
 from selfcal_ros.core.cameras.pinhole import PinholeCamera
 from selfcal_ros.core.cameras.distorted import DistortedPinhole, LensDistortion
@@ -44,6 +45,8 @@ def main() -> int:
     ap.add_argument("--no-affine", action="store_true", help="LK alone (TrackerConfig.affine_min_side 0)")
     ap.add_argument("--corners", type=int, default=600, help="TrackerConfig.max_corners")
     ap.add_argument("--fb-px", type=float, default=TrackerConfig.fb_px, help="TrackerConfig.fb_px")
+    ap.add_argument("--huber-px", type=float, default=WindowConfig.huber_px, help="WindowConfig.huber_px")
+    ap.add_argument("--outlier-px", type=float, default=WindowConfig.outlier_px, help="WindowConfig.outlier_px")
     ap.add_argument("--kitti", action="store_true", help="the shared real KITTI frames instead (truth P_rect_02)")
     ap.add_argument("--kitti-rotated", type=float, default=None, metavar="YAW",
                     help="the shared real KITTI frames through a +-YAW deg turn (bench_kitti_rotated.py)")
@@ -59,6 +62,8 @@ def main() -> int:
     ap.add_argument("--exposure", type=float, default=0.0, help="synthetic: exposure changes, relative")
     ap.add_argument("--refine", type=float, default=None, metavar="SCALE",
                     help="with --lens: refine k1, k2 from SCALE x the true ones (else D is held at the truth)")
+    ap.add_argument("--odometry-standin", action="store_true",
+                    help="bench_odometry_turn's stand-in instead (a corner, 51 frames, 1241x376, odometry K)")
     ap.add_argument("--aligned-mips", action="store_true",
                     help="synthetic: render with the mip levels centred on each other (track_truth.aligned_mips)")
     ap.add_argument("--hold-k", action="store_true",
@@ -83,9 +88,14 @@ def main() -> int:
         truth = PinholeCamera(W, H, 721.5377, 721.5377, 609.5593, 172.8540)
     else:
         f = {} if a.fx_ratio is None else {"fx": a.fx_ratio * a.W, "fy": a.fx_ratio * a.W}
-        seq = generate(a.motion, a.N, a.seed, a.W, a.H, distortion=lens, movers=a.movers, noise=a.noise,
+        motion, N, W, H = a.motion, a.N, a.W, a.H
+        if a.odometry_standin:
+            from bench_odometry_turn import K_ODOMETRY, SIZE
+
+            motion, N, (W, H), f = "corner", 51, SIZE, dict(K_ODOMETRY)
+        seq = generate(motion, N, a.seed, W, H, distortion=lens, movers=a.movers, noise=a.noise,
                        exposure=a.exposure, **f)
-        images, K, W, H = seq.images, seq.K, a.W, a.H
+        images, K = seq.images, seq.K
         if a.rotate is not None:
             from bench_kitti_rotated import rotate_frames
 
@@ -93,7 +103,8 @@ def main() -> int:
             H, W = images[0].shape[:2]
         truth = PinholeCamera(W, H, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
     start = PinholeCamera(W, H, truth.fx * a.start, truth.fy * a.start, truth.cx + a.dcx, truth.cy + a.dcy)
-    est = WindowEstimator(distortion=lens, refine_distortion=a.refine is not None)
+    est = WindowEstimator(distortion=lens, refine_distortion=a.refine is not None,
+                          config=WindowConfig(huber_px=a.huber_px, outlier_px=a.outlier_px))
     if a.refine is not None:
         start = DistortedPinhole.of(start, lens.with_radial(a.refine * lens.coeffs[0], a.refine * lens.coeffs[1]))
     tracking = TrackerConfig(max_track_age=a.track_age, max_corners=a.corners, affine_track_age=a.affine_age, fb_px=a.fb_px,
