@@ -10,8 +10,8 @@ error there is what a focal length absorbs).
 --aligned-mips renders with the texture's mip levels centred on each other (see `aligned_mips`): the
 renderer's own sampling, not the tracker, then moves no texture between frames.
 
-    python bench/track_truth.py [--motion turns] [--seed 21] [--W 1242] [--H 375] [--N 60] [--aligned-mips]
-                                [--affine-min-side S] [--out F]
+    python bench/track_truth.py [--motion turns] [--seed 21] [--W 1242] [--H 375] [--N 60] [--odometry-standin]
+                                [--aligned-mips] [--affine-min-side S] [--out F]
 """
 from __future__ import annotations
 
@@ -117,14 +117,15 @@ def by_age(rows: np.ndarray, K: np.ndarray, max_age: int = 11) -> list[dict]:
     e = rows[:, 3:5] - rows[:, 5:7]
     age = rows[:, 2].astype(int)
     off = rows[:, 5:7] - K[:2, 2]
-    ok = np.linalg.norm(e, axis=1) < 2.0             # beyond: a mistracked corner, not the bias looked for
+    ok = np.linalg.norm(e, axis=1) < 2.0    # the per-age statistics leave out mistracks (main counts the tail apart)
     out = []
     for a in range(1, max_age + 1):
         m = ok & (age == a)
         if m.sum() < 20:
             break
         s = (e[m] * off[m]).sum(0) / (off[m] ** 2).sum(0)
-        out.append({"age": a, "n": int(m.sum()), "median_abs_px": round(float(np.median(np.linalg.norm(e[m], axis=1))), 3),
+        med = float(np.median(np.linalg.norm(e[m], axis=1)))
+        out.append({"age": a, "n": int(m.sum()), "median_abs_px": round(med, 3),
                     "mean_px": [round(float(v), 3) for v in e[m].mean(0)],
                     "scale_x_1e3": round(1e3 * float(s[0]), 3), "scale_y_1e3": round(1e3 * float(s[1]), 3)})
     return out
@@ -137,6 +138,8 @@ def main() -> int:
     ap.add_argument("--W", type=int, default=1242)
     ap.add_argument("--H", type=int, default=375)
     ap.add_argument("--N", type=int, default=60)
+    ap.add_argument("--odometry-standin", action="store_true",
+                    help="bench_odometry_turn's stand-in instead (a corner, 51 frames, 1241x376, odometry K, clean)")
     ap.add_argument("--aligned-mips", action="store_true", help="render with the mip levels centred (aligned_mips)")
     ap.add_argument("--affine-min-side", type=int, default=None, help="TrackerConfig.affine_min_side")
     ap.add_argument("--out", default=None, help="append the result as a JSON line to this file")
@@ -145,16 +148,22 @@ def main() -> int:
         aligned_mips()
     from selfcal_ros.data.synthetic import generate
 
-    seq = generate(a.motion, a.N, a.seed, a.W, a.H)
+    if a.odometry_standin:
+        from bench_odometry_turn import K_ODOMETRY, SIZE
+
+        seq = generate("corner", 51, a.seed, *SIZE, **K_ODOMETRY)
+    else:
+        seq = generate(a.motion, a.N, a.seed, a.W, a.H)
     rows = track_errors(seq, a.affine_min_side)
     table = by_age(rows, seq.K)
-    e = rows[:, 3:5] - rows[:, 5:7]
-    print(f"{len(rows)} observations, median |error| {np.median(np.linalg.norm(e, axis=1)):.3f} px")
+    e = np.linalg.norm(rows[:, 3:5] - rows[:, 5:7], axis=1)
+    tail = {f">={t:g}px": round(float((e >= t).mean()), 4) for t in (0.3, 1.0, 4.0)}
+    print(f"{len(rows)} observations, median |error| {np.median(e):.3f} px, shares {tail}")
     for r in table:
         print(json.dumps(r))
     if a.out:
         with open(a.out, "a") as f:
-            f.write(json.dumps({**results_header("bench/track_truth.py"), "by_age": table}) + "\n")
+            f.write(json.dumps({**results_header("bench/track_truth.py"), "tail": tail, "by_age": table}) + "\n")
     return 0
 
 

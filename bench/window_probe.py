@@ -107,8 +107,8 @@ def main() -> int:
                           config=WindowConfig(huber_px=a.huber_px, outlier_px=a.outlier_px))
     if a.refine is not None:
         start = DistortedPinhole.of(start, lens.with_radial(a.refine * lens.coeffs[0], a.refine * lens.coeffs[1]))
-    tracking = TrackerConfig(max_track_age=a.track_age, max_corners=a.corners, affine_track_age=a.affine_age, fb_px=a.fb_px,
-                             affine_min_side=0 if a.no_affine else TrackerConfig.affine_min_side)
+    tracking = TrackerConfig(max_track_age=a.track_age, max_corners=a.corners, affine_track_age=a.affine_age,
+                             affine_min_side=0 if a.no_affine else TrackerConfig.affine_min_side, fb_px=a.fb_px)
     est.tracker = WindowTracker(tracking, est.window)
 
     def depth(x: torch.Tensor) -> torch.Tensor:
