@@ -19,7 +19,6 @@ import json
 import subprocess
 import sys
 import tempfile
-import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -29,7 +28,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 sys.path.insert(0, str(REPO / "bench"))
-from bench_starts import STARTS  # noqa: E402
+from bench_starts import STARTS, _replay  # noqa: E402
 from measure import write_results  # noqa: E402
 
 SIZE = (1241, 376)
@@ -61,13 +60,7 @@ def replay_start(seq_dir: Path, K: np.ndarray, start: tuple[float, float, float]
                            "--nominal-k", *map(str, nominal), "--overwrite"], capture_output=True, text=True)
     if conv.returncode != 0:
         raise RuntimeError(conv.stderr[-2000:])
-    t0 = time.perf_counter()
-    out = subprocess.run([str(BIN / "selfcal"), "replay", str(bag), "--report", str(report), "-q", "--device", "cpu"],
-                         capture_output=True, text=True)
-    wall = time.perf_counter() - t0
-    if out.returncode != 0:
-        raise RuntimeError(out.stderr[-2000:])
-    r = json.loads(report.read_text())
+    r, wall = _replay(bag, report, params=None)
     accepted = [g for g in r["gate"] if g["accepted"]]
     e, e0 = r["error"], r["initial_error"]
     return {"start": {"f_scale": s, "dcx_px": dcx, "dcy_px": dcy},

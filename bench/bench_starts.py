@@ -39,11 +39,13 @@ def _bag(seq, K_nominal: np.ndarray, path: Path) -> Path:
     return write_bag(seq, path, overwrite=True)
 
 
-def _replay(bag: Path, report: Path, params: str = "synthetic.yaml") -> tuple[dict, float]:
-    """`selfcal replay` of `bag` with launch_configs/`params` -> (its report, wall seconds)."""
+def _replay(bag: Path, report: Path, params: str | None = "synthetic.yaml") -> tuple[dict, float]:
+    """`selfcal replay` of `bag` with launch_configs/`params` (None: the default parameters) -> (its report, wall
+    seconds)."""
     t0 = time.perf_counter()
+    given = [] if params is None else ["--params", str(REPO / "launch_configs" / params)]
     out = subprocess.run([str(BIN / "selfcal"), "replay", str(bag), "--report", str(report), "-q", "--device", "cpu",
-                          "--params", str(REPO / "launch_configs" / params)], capture_output=True, text=True)
+                          *given], capture_output=True, text=True)
     if out.returncode != 0:
         raise RuntimeError(out.stderr[-2000:])
     return json.loads(report.read_text()), time.perf_counter() - t0

@@ -27,7 +27,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "bench"))
 import bench_odometry_turn as odo  # noqa: E402
 from measure import results_header  # noqa: E402
-from track_truth import birth_points, pipeline_tracks  # noqa: E402
+from track_truth import birth_points, pipeline_tracks, true_pixels  # noqa: E402
 
 
 def swapped(seq, tracker, points: dict[int, np.ndarray], keep_error=None):
@@ -40,10 +40,7 @@ def swapped(seq, tracker, points: dict[int, np.ndarray], keep_error=None):
     for f in tracker.frames:
         keep = np.array([t in points for t in f.ids.tolist()], bool)
         ids, seen = f.ids[keep], f.pts[keep].astype(np.float64)
-        T = seq.poses[f.kf]
-        P = np.array([points[t] for t in ids.tolist()]).reshape(-1, 3)
-        q = (seq.K @ (T[:3, :3].T @ (P - T[:3, 3]).T)).T
-        pts = q[:, :2] / q[:, 2:3]
+        pts = true_pixels(seq, f.kf, np.array([points[t] for t in ids.tolist()]).reshape(-1, 3))
         if keep_error is not None:
             sel = keep_error(np.linalg.norm(seen - pts, axis=1))
             pts[sel] = seen[sel]

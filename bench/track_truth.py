@@ -91,6 +91,13 @@ def birth_points(seq, tracker) -> dict[int, np.ndarray]:
     return out
 
 
+def true_pixels(seq, kf: int, points: np.ndarray) -> np.ndarray:
+    """(N, 3) world points -> (N, 2) their true pixels in keyframe kf (the sequence's pose and K)."""
+    T = seq.poses[kf]
+    q = (seq.K @ (T[:3, :3].T @ (points - T[:3, 3]).T)).T
+    return q[:, :2] / q[:, 2:3]
+
+
 def track_errors(seq, affine_min_side: int | None = None) -> np.ndarray:
     """(M, 7) rows (track id, keyframe, age, tracked x, y, true x, y) in image pixels, for every observation after
     its track's birth, of the tracks not rejected whose birth depth is known (birth_points)."""
@@ -105,9 +112,8 @@ def track_errors(seq, affine_min_side: int | None = None) -> np.ndarray:
     for tid, obs in seen.items():
         born = obs[0][0]
         for kf, p in obs[1:]:
-            T = seq.poses[kf]
-            q = seq.K @ (T[:3, :3].T @ (points[tid] - T[:3, 3]))
-            rows.append((tid, kf, kf - born, p[0], p[1], q[0] / q[2], q[1] / q[2]))
+            q = true_pixels(seq, kf, points[tid][None])[0]
+            rows.append((tid, kf, kf - born, p[0], p[1], q[0], q[1]))
     return np.array(rows)
 
 
