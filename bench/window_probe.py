@@ -47,6 +47,8 @@ def main() -> int:
     ap.add_argument("--fb-px", type=float, default=TrackerConfig.fb_px, help="TrackerConfig.fb_px")
     ap.add_argument("--huber-px", type=float, default=WindowConfig.huber_px, help="WindowConfig.huber_px")
     ap.add_argument("--outlier-px", type=float, default=WindowConfig.outlier_px, help="WindowConfig.outlier_px")
+    ap.add_argument("--two-pass", type=float, default=None, metavar="CUT",
+                    help="a second solve each round without the tracks above CUT px (bench/two_pass.py)")
     ap.add_argument("--kitti", action="store_true", help="the shared real KITTI frames instead (truth P_rect_02)")
     ap.add_argument("--kitti-rotated", type=float, default=None, metavar="YAW",
                     help="the shared real KITTI frames through a +-YAW deg turn (bench_kitti_rotated.py)")
@@ -102,6 +104,10 @@ def main() -> int:
             images, K, _ = rotate_frames(list(images), K, a.rotate)
             H, W = images[0].shape[:2]
         truth = PinholeCamera(W, H, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+    if a.two_pass is not None:
+        import two_pass
+
+        two_pass.install(a.two_pass)
     start = PinholeCamera(W, H, truth.fx * a.start, truth.fy * a.start, truth.cx + a.dcx, truth.cy + a.dcy)
     est = WindowEstimator(distortion=lens, refine_distortion=a.refine is not None,
                           config=WindowConfig(huber_px=a.huber_px, outlier_px=a.outlier_px))
