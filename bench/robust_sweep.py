@@ -43,6 +43,7 @@ VARIANTS: dict[str, tuple[str, ...]] = {
     "two-pass-2.5": ("--two-pass", "2.5"),
     "huber-0.5-outlier-1.5": ("--huber-px", "0.5", "--outlier-px", "1.5"),
     "outlier-1.5": ("--outlier-px", "1.5"),
+    **{f"ncc-{c}": ("--min-ncc", c) for c in ("0.9", "0.95", "0.97", "0.98")},
 }
 LAST = re.compile(r"^kf (\d+) .*? fx ([+-][\d.]+)% cx ([+-][\d.]+) cy ([+-][\d.]+) sig ([\d.]+|inf)%")
 
@@ -72,10 +73,10 @@ def summary(rows: dict[str, dict]) -> dict:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--variants", default=",".join(VARIANTS))
-    ap.add_argument("--only", default="", help="run only the cases whose name contains this")
+    ap.add_argument("--only", default="", help="run only the cases whose name contains one of these (a,b,...)")
     ap.add_argument("--out", default=str(BENCH / "results" / "history" / "robust_sweep.json"))
     a = ap.parse_args()
-    cases = {n: c for n, c in CASES.items() if a.only in n}
+    cases = {n: c for n, c in CASES.items() if any(o in n for o in a.only.split(","))}
     variants = a.variants.split(",")
     jobs = [(v, n) for v in variants for n in cases]
     with ThreadPoolExecutor(2) as pool:

@@ -45,6 +45,8 @@ def main() -> int:
     ap.add_argument("--no-affine", action="store_true", help="LK alone (TrackerConfig.affine_min_side 0)")
     ap.add_argument("--corners", type=int, default=600, help="TrackerConfig.max_corners")
     ap.add_argument("--fb-px", type=float, default=TrackerConfig.fb_px, help="TrackerConfig.fb_px")
+    ap.add_argument("--min-ncc", type=float, default=TrackerConfig.min_template_ncc,
+                    help="TrackerConfig.min_template_ncc")
     ap.add_argument("--huber-px", type=float, default=WindowConfig.huber_px, help="WindowConfig.huber_px")
     ap.add_argument("--outlier-px", type=float, default=WindowConfig.outlier_px, help="WindowConfig.outlier_px")
     ap.add_argument("--two-pass", type=float, default=None, metavar="CUT",
@@ -114,7 +116,8 @@ def main() -> int:
     if a.refine is not None:
         start = DistortedPinhole.of(start, lens.with_radial(a.refine * lens.coeffs[0], a.refine * lens.coeffs[1]))
     tracking = TrackerConfig(max_track_age=a.track_age, max_corners=a.corners, affine_track_age=a.affine_age,
-                             affine_min_side=0 if a.no_affine else TrackerConfig.affine_min_side, fb_px=a.fb_px)
+                             affine_min_side=0 if a.no_affine else TrackerConfig.affine_min_side, fb_px=a.fb_px,
+                             min_template_ncc=a.min_ncc)
     est.tracker = WindowTracker(tracking, est.window)
 
     def depth(x: torch.Tensor) -> torch.Tensor:

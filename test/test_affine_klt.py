@@ -4,7 +4,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from selfcal_ros.core.calib.affine_klt import patch_offsets, refine_affine, sample_templates
+from selfcal_ros.core.calib.affine_klt import patch_offsets, refine_affine, sample_templates, template_ncc
 from selfcal_ros.core.calib.tracks import TrackerConfig, WindowTracker, lk_params, normalise_grey
 
 
@@ -50,13 +50,12 @@ def test_a_fit_to_the_wrong_patch_keeps_lks_point():
     assert np.array_equal(p, start) and np.array_equal(A, np.tile(np.eye(2, dtype=np.float32), (3, 1, 1)))
 
 
-def _true_error(width: int, height: int, affine: bool, frames: int = 8) -> float:
-    """Median |tracked - true| px of the observations 4+ keyframes after their birth, WindowTracker over a
+def _true_errors(width: int, height: int, cfg: TrackerConfig, frames: int = 8) -> np.ndarray:
+    """(M,) |tracked - true| px of the observations 4+ keyframes after their birth, WindowTracker over a
     synthetic corner (movers, noise, exposure), against the renderer's projection of each track's birth pixel."""
     from selfcal_ros.data.synthetic import generate
 
     seq = generate("corner", frames, 5, width, height, movers=3, noise=2.0, exposure=0.2)
-    cfg = TrackerConfig() if affine else TrackerConfig(affine_min_side=0)
     tr = WindowTracker(cfg, 64)
     K, Ki = seq.K, np.linalg.inv(seq.K)
     born: dict[int, tuple[int, np.ndarray]] = {}
@@ -75,7 +74,13 @@ def _true_error(width: int, height: int, affine: bool, frames: int = 8) -> float
             x = K @ X[:3]
             errs.append(np.linalg.norm(q - x[:2] / x[2]))
     assert len(errs) > 200
-    return float(np.median(errs))
+    return np.array(errs)
+
+
+def _true_error(width: int, height: int, affine: bool) -> float:
+    """The median of _true_errors with the default tracker (affine False: LK alone)."""
+    cfg = TrackerConfig() if affine else TrackerConfig(affine_min_side=0)
+    return float(np.median(_true_errors(width, height, cfg)))
 
 
 def test_tracks_at_1242_px_are_refined_and_closer_to_the_truth():
@@ -99,3 +104,47 @@ def test_no_refinement_at_640_px_and_templates_only_for_live_tracks():
     assert set(tr._template) == set(tr.frames[-1].ids.tolist())
     tr.reset()
     assert not tr._template and not tr._warp
+
+
+def test_template_ncc_is_one_for_the_same_patch_and_low_for_another():
+    img, other = _texture(0), _texture(7)
+    pts = np.array([[300.0, 150.0], [800.0, 200.0]], np.float32)
+    off = patch_offsets(21)
+    eye = np.tile(np.eye(2, dtype=np.float32), (2, 1, 1))
+    same = template_ncc(img, 0.5 * sample_templates(img, pts, off) + 40.0, off, pts, eye)   # gain and offset apart
+    assert np.all(same > 0.999), same
+    assert np.all(template_ncc(img, sample_templates(other, pts, off), off, pts, eye) < 0.5)
+
+
+def test_a_track_whose_patch_stops_matching_its_birth_template_is_ended():
+    """Half the image shifts by (1.3, -0.8) px; in the right half another texture is blended in at 50 %. LK still
+    follows most of the right half (the old texture is half the signal), but those patches correlate about 0.7
+    with their birth templates: with the monitoring they end there, without it they go on. The left half goes on
+    either way."""
+    img, other = _texture(0), _texture(7)
+    M = np.float32([[1, 0, 1.3], [0, 1, -0.8]])
+    cur = cv2.warpAffine(img, M, img.shape[::-1]).astype(np.float32)
+    blend = 0.5 * cur + 0.5 * cv2.warpAffine(other, M, img.shape[::-1]).astype(np.float32)
+    cur[:, 600:] = blend[:, 600:]
+    cur = np.clip(cur, 0, 255).astype(np.uint8)
+    alive = {}
+    for c in (0.0, TrackerConfig.min_template_ncc):
+        tr = WindowTracker(TrackerConfig(min_template_ncc=c), 64)
+        f0 = tr.add(0, 0.0, img)
+        left = {t for t, x in zip(f0.ids.tolist(), f0.pts[:, 0]) if x < 580}
+        right = {t for t, x in zip(f0.ids.tolist(), f0.pts[:, 0]) if x > 620}
+        ids = set(tr.add(1, 0.1, cur).ids.tolist())
+        alive[c] = (len(left & ids) / len(left), len(right & ids) / len(right))
+    assert TrackerConfig.min_template_ncc > 0
+    (left0, right0), (left1, right1) = alive[0.0], alive[TrackerConfig.min_template_ncc]
+    assert right0 > 0.8 and right1 < 0.05, alive
+    assert left0 > 0.9 and left1 > 0.9, alive
+
+
+def test_the_monitoring_cuts_the_tail_of_tracking_errors():
+    """The observations 1 px or more off the truth (corner seed 5 at 1242x375, movers, noise, exposure): under
+    half as many with the monitoring as without (measured: 2.6 % against 17.8 %; 0.3 px or more: 17 / 39 %).
+    The tail, not the bulk, is what biases the window's focal (tracks.py)."""
+    off = _true_errors(1242, 375, TrackerConfig(min_template_ncc=0.0))
+    on = _true_errors(1242, 375, TrackerConfig())
+    assert (on >= 1.0).mean() < 0.5 * (off >= 1.0).mean(), ((on >= 1.0).mean(), (off >= 1.0).mean())

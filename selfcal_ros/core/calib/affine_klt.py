@@ -96,3 +96,16 @@ def refine_affine(grey: np.ndarray, templates: np.ndarray, offsets: np.ndarray, 
     p[~ok] = pts[~ok]
     a[~ok] = A[~ok]
     return p, a, ok
+
+
+def template_ncc(grey: np.ndarray, templates: np.ndarray, offsets: np.ndarray, pts: np.ndarray,
+                 A: np.ndarray) -> np.ndarray:
+    """Normalised cross-correlation of each template with `grey` warped by (pts, A): 1 is a perfect match up to gain
+    and offset. grey (h, w) uint8; templates (N, P); offsets (P, 2); pts (N, 2); A (N, 2, 2) -> (N,) float32."""
+    if len(pts) == 0:
+        return np.zeros(0, np.float32)
+    xy = pts[:, None, :].astype(np.float32) + offsets[None] @ A.astype(np.float32).transpose(0, 2, 1)
+    I = _sample(grey.astype(np.float32, copy=False), xy)
+    Ic = I - I.mean(1, keepdims=True)
+    Tc = templates - templates.mean(1, keepdims=True)
+    return ((Ic * Tc).sum(1) / np.sqrt((Ic ** 2).sum(1) * (Tc ** 2).sum(1) + 1e-6)).astype(np.float32)

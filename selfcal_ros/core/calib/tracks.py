@@ -9,6 +9,7 @@ Each new keyframe:
 - replenishment up to `max_corners`, away from the surviving tracks, at the full tracking resolution;
 - where LK's window is large enough (`affine_min_side`), each track's point is refined by fitting its birth
   template with an affine warp (affine_klt.py): LK's translated window errs where the scene deforms it;
+  a refined track whose patch no longer correlates with that template (`min_template_ncc`) ends there;
 - a track older than `max_track_age` keyframes (`affine_track_age` where refined) goes on under a new id
   (bounded KLT drift per landmark);
 - when no track survives (a cut, a cover), the window restarts at that keyframe.
@@ -23,7 +24,7 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from selfcal_ros.core.calib.affine_klt import patch_offsets, refine_affine, sample_templates
+from selfcal_ros.core.calib.affine_klt import patch_offsets, refine_affine, sample_templates, template_ncc
 
 _LK = dict(maxLevel=3, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
 
@@ -78,6 +79,14 @@ class TrackerConfig:
     # +0.24). Its cost: turns at 1242x375 seeds 21 / 22, +0.62 / +0.79 % against LK's +0.15 / -0.31 (old patches
     # deform beyond affine on the S-curves: 0.8 px at age 11).
     affine_track_age: int = 12
+    # Where refined: a track whose patch correlates with its birth template below this (NCC, after the affine fit
+    # with gain and offset) is ended at that keyframe (Shi-Tomasi's feature monitoring). Why: the window's focal
+    # bias comes from the few percent of observations that are 0.3-4 px off (bench/NOTES.md "Session 25"); they
+    # pass the forward-backward and epipolar checks but no longer look like their birth patch. Measured on the
+    # odometry stand-in seed 33 (1241x376): observations >= 1 px off had a median NCC of 0.95, those < 0.3 px
+    # 0.996; leaving out those below 0.95 takes the >= 1 px share from 10.8 to 5.4 %, and the window's fx from
+    # +2.54 to +0.60 % (bench/NOTES.md "Session 27"). 0 = never.
+    min_template_ncc: float = 0.95
     # Each image is brought to one mean and contrast before tracking: LK assumes constant brightness, and real
     # cameras change exposure from frame to frame (a global gain is removed exactly).
     normalise: bool = True
@@ -142,7 +151,8 @@ class WindowTracker:
                 self.frames.clear()
             else:
                 if self.affine(grey.shape[1]):
-                    pts = self._refine(grey, ids, pts)
+                    pts, keep = self._refine(grey, ids, pts)
+                    ids, pts = ids[keep], pts[keep]
                 if self.track_age(grey.shape[1]) > 0:
                     ids = self._renew_old(ids, self.track_age(grey.shape[1]))
         n_old = len(ids)
@@ -194,22 +204,27 @@ class WindowTracker:
         keep = np.array([int(i) not in self.rejected for i in ids], bool)
         return ids[keep], b[keep].astype(np.float32)
 
-    def _refine(self, grey: np.ndarray, ids: np.ndarray, pts: np.ndarray) -> np.ndarray:
-        """LK's points (N, 2) of tracks `ids` -> the same, refined against each track's birth template (a track
-        without one, or whose fit fails, keeps LK's point)."""
+    def _refine(self, grey: np.ndarray, ids: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """LK's points (N, 2) of tracks `ids` -> (the same refined against each track's birth template, (N,) bool
+        keep). A track without a template, or whose fit fails, keeps LK's point; a track whose patch no longer
+        matches its birth template (NCC below `min_template_ncc`) is ended here (keep False)."""
+        keep = np.ones(len(ids), bool)
         have = np.array([int(t) in self._template for t in ids.tolist()], bool)
         if not have.any():
-            return pts
+            return pts, keep
         side = lk_params(self.config, grey.shape[1])["winSize"][0]
+        offsets = patch_offsets(side)
         sel = ids[have].tolist()
         T = np.stack([self._template[t] for t in sel])
         A = np.stack([self._warp[t] for t in sel])
-        p, A, _ = refine_affine(grey, T, patch_offsets(side), pts[have], A)
+        p, A, _ = refine_affine(grey, T, offsets, pts[have], A)
         pts = pts.copy()
         pts[have] = p
         for t, a in zip(sel, A):
             self._warp[t] = a
-        return pts
+        if self.config.min_template_ncc > 0:
+            keep[have] = template_ncc(grey, T, offsets, p, A) >= self.config.min_template_ncc
+        return pts, keep
 
     def _keep_templates(self, grey: np.ndarray, ids: np.ndarray, pts: np.ndarray) -> None:
         """Birth templates for the tracks that have none (new, or renewed under a new id), from this keyframe;
