@@ -182,7 +182,7 @@ def bench_latency(model: str, rates: list[float], seconds: float, transport: str
                    "first_round_s": rounds_start, "transport": transport or "default (SHM + UDPv4)",
                    "publisher": "reliable" if reliable else "best effort", "node_qos": diag.get("image_qos", ""),
                    "node_cpu_s_per_s": round(cpu_share, 3)}
-            res["lost_before_node"] = sent - res["received"] - res["dropped_queue"]
+            res["lost_before_node"] = sent - res["received"]      # "received" counts the queue's drops too
             print(f"latency: {res}", flush=True)
             results[f"{int(rate)}hz"] = res
     return results

@@ -11,7 +11,10 @@ error there is what a focal length absorbs).
 renderer's own sampling, not the tracker, then moves no texture between frames.
 
     python bench/track_truth.py [--motion turns] [--seed 21] [--W 1242] [--H 375] [--N 60] [--odometry-standin]
-                                [--aligned-mips] [--affine-min-side S] [--out F]
+                                [--aligned-mips] [--affine-min-side S] [--ncc] [--out F]
+
+--ncc runs the tracker without its feature monitoring (min_template_ncc 0) and reports each refined observation's
+correlation with its birth template against its error: by error band, and which floor would leave what out.
 """
 from __future__ import annotations
 
@@ -41,7 +44,7 @@ def aligned_mips() -> None:
                                    sample(self, tex, u, v, lod, True))
 
 
-def pipeline_tracks(seq, every: int, affine_min_side: int | None = None):
+def pipeline_tracks(seq, every: int, affine_min_side: int | None = None, min_ncc: float | None = None):
     """The WindowEstimator's tracker after the whole sequence, with a round from the true K every `every`
     keyframes (so that its epipolar and outlier rejections run as in a replay)."""
     from selfcal_ros.core.calib.tracks import TrackerConfig, WindowTracker
@@ -52,8 +55,11 @@ def pipeline_tracks(seq, every: int, affine_min_side: int | None = None):
     K, W, H = seq.K, seq.width, seq.height
     truth = PinholeCamera(W, H, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
     est = WindowEstimator()
-    if affine_min_side is not None:
-        est.tracker = WindowTracker(TrackerConfig(affine_min_side=affine_min_side), est.window)
+    if affine_min_side is not None or min_ncc is not None:
+        cfg = TrackerConfig()
+        cfg.affine_min_side = cfg.affine_min_side if affine_min_side is None else affine_min_side
+        cfg.min_template_ncc = cfg.min_template_ncc if min_ncc is None else min_ncc
+        est.tracker = WindowTracker(cfg, est.window)
 
     def depth(x: torch.Tensor) -> torch.Tensor:
         return torch.full((len(x), 1, x.shape[2], x.shape[3]), 15.0)
@@ -98,10 +104,10 @@ def true_pixels(seq, kf: int, points: np.ndarray) -> np.ndarray:
     return q[:, :2] / q[:, 2:3]
 
 
-def track_errors(seq, affine_min_side: int | None = None) -> np.ndarray:
+def track_errors(seq, affine_min_side: int | None = None, min_ncc: float | None = None) -> np.ndarray:
     """(M, 7) rows (track id, keyframe, age, tracked x, y, true x, y) in image pixels, for every observation after
     its track's birth, of the tracks not rejected whose birth depth is known (birth_points)."""
-    tracker = pipeline_tracks(seq, 3, affine_min_side)
+    tracker = pipeline_tracks(seq, 3, affine_min_side, min_ncc)
     points = birth_points(seq, tracker)
     seen: dict[int, list[tuple[int, np.ndarray]]] = {}
     for f in tracker.frames:
@@ -137,6 +143,51 @@ def by_age(rows: np.ndarray, K: np.ndarray, max_age: int = 11) -> list[dict]:
     return out
 
 
+def record_ncc() -> dict[tuple[int, int], float]:
+    """Patch WindowTracker._refine to record each refined point's NCC with its birth template -> the record,
+    (track id, keyframe serial) -> NCC (filled as the tracker runs; the serial is the keyframe here)."""
+    from selfcal_ros.core.calib import tracks
+    from selfcal_ros.core.calib.affine_klt import patch_offsets, template_ncc
+
+    seen: dict[tuple[int, int], float] = {}
+    refine = tracks.WindowTracker._refine
+
+    def recording(self, grey, ids, pts):
+        out, keep = refine(self, grey, ids, pts)
+        have = [i for i, t in enumerate(ids.tolist()) if t in self._template]
+        if have:
+            side = tracks.lk_params(self.config, grey.shape[1])["winSize"][0]
+            sel = [int(ids[i]) for i in have]
+            n = template_ncc(grey, np.stack([self._template[t] for t in sel]), patch_offsets(side), out[have],
+                             np.stack([self._warp[t] for t in sel]))
+            seen.update({(t, self._serial): float(v) for t, v in zip(sel, n)})
+        return out, keep
+
+    tracks.WindowTracker._refine = recording
+    return seen
+
+
+def ncc_table(rows: np.ndarray, ncc: dict[tuple[int, int], float]) -> dict:
+    """Observations' NCC by error band, and the tail left after leaving out those below each floor."""
+    e = np.linalg.norm(rows[:, 3:5] - rows[:, 5:7], axis=1)
+    n = np.array([ncc.get((int(t), int(k)), np.nan) for t, k in rows[:, :2]])
+    m = np.isfinite(n)
+    bands = {}
+    for lo, hi in ((0, 0.3), (0.3, 1), (1, 4), (4, np.inf)):
+        b = m & (e >= lo) & (e < hi)
+        if b.any():
+            bands[f"[{lo:g},{hi:g})px"] = {"n": int(b.sum()), "median": round(float(np.median(n[b])), 4),
+                                           "p10": round(float(np.percentile(n[b], 10)), 4)}
+    floors = {}
+    for f in (0.9, 0.95, 0.97, 0.98):
+        keep = m & (n >= f)
+        floors[str(f)] = {"left_out": round(float(1 - keep.sum() / m.sum()), 3),
+                          ">=0.3px": round(float((e[keep] >= 0.3).mean()), 3),
+                          ">=1px": round(float((e[keep] >= 1).mean()), 3)}
+    return {"observations": int(m.sum()), ">=0.3px": round(float((e[m] >= 0.3).mean()), 3),
+            ">=1px": round(float((e[m] >= 1).mean()), 3), "bands": bands, "floors": floors}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--motion", default="turns")
@@ -148,6 +199,7 @@ def main() -> int:
                     help="bench_odometry_turn's stand-in instead (a corner, 51 frames, 1241x376, odometry K, clean)")
     ap.add_argument("--aligned-mips", action="store_true", help="render with the mip levels centred (aligned_mips)")
     ap.add_argument("--affine-min-side", type=int, default=None, help="TrackerConfig.affine_min_side")
+    ap.add_argument("--ncc", action="store_true", help="NCC with the birth template against the error (see above)")
     ap.add_argument("--out", default=None, help="append the result as a JSON line to this file")
     a = ap.parse_args()
     if a.aligned_mips:
@@ -160,7 +212,10 @@ def main() -> int:
         seq = generate("corner", 51, a.seed, *SIZE, **K_ODOMETRY)
     else:
         seq = generate(a.motion, a.N, a.seed, a.W, a.H)
-    rows = track_errors(seq, a.affine_min_side)
+    ncc = record_ncc() if a.ncc else None
+    rows = track_errors(seq, a.affine_min_side, 0.0 if a.ncc else None)
+    if ncc is not None:
+        print(json.dumps(ncc_table(rows, ncc)))
     table = by_age(rows, seq.K)
     e = np.linalg.norm(rows[:, 3:5] - rows[:, 5:7], axis=1)
     tail = {f">={t:g}px": round(float((e >= t).mean()), 4) for t in (0.3, 1.0, 4.0)}
