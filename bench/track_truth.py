@@ -55,11 +55,9 @@ def pipeline_tracks(seq, every: int, affine_min_side: int | None = None, min_ncc
     K, W, H = seq.K, seq.width, seq.height
     truth = PinholeCamera(W, H, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
     est = WindowEstimator()
-    if affine_min_side is not None or min_ncc is not None:
-        cfg = TrackerConfig()
-        cfg.affine_min_side = cfg.affine_min_side if affine_min_side is None else affine_min_side
-        cfg.min_template_ncc = cfg.min_template_ncc if min_ncc is None else min_ncc
-        est.tracker = WindowTracker(cfg, est.window)
+    given = {k: v for k, v in (("affine_min_side", affine_min_side), ("min_template_ncc", min_ncc)) if v is not None}
+    if given:
+        est.tracker = WindowTracker(TrackerConfig(**given), est.window)
 
     def depth(x: torch.Tensor) -> torch.Tensor:
         return torch.full((len(x), 1, x.shape[2], x.shape[3]), 15.0)
