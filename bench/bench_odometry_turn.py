@@ -10,7 +10,7 @@ Per seed and start: the published error, the accepts, the stream time of the fir
 the spread of the four published K. Two replays run at a time (each its own process), so wall times are under that
 load. Writes bench/results/odometry_turn.json with the commit, command, date, machine and load.
 
-    python bench/bench_odometry_turn.py [--seeds 31 32 33 34] [--out FILE]
+    python bench/bench_odometry_turn.py [--seeds 31 32 33 34] [--out FILE] [--monitor RULE]
 """
 from __future__ import annotations
 
@@ -75,9 +75,17 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[31, 32, 33, 34])
     ap.add_argument("--out", default=str(REPO / "bench" / "results" / "odometry_turn.json"))
+    ap.add_argument("--monitor", default=None, metavar="RULE",
+                    help="replay with this feature-monitoring rule (bench/monitor_rules.py), for screens")
     args = ap.parse_args()
     rows = []
     with tempfile.TemporaryDirectory() as td, ThreadPoolExecutor(2) as pool:
+        if args.monitor:
+            import bench_starts
+            from monitor_rules import write_wrapper
+
+            global BIN
+            BIN = bench_starts.BIN = write_wrapper(args.monitor, Path(td) / "bin").parent
         for seed in args.seeds:
             work = Path(td) / f"seed{seed}"
             seq_dir, K = write_sequence(seed, work)

@@ -47,6 +47,8 @@ def main() -> int:
     ap.add_argument("--fb-px", type=float, default=TrackerConfig.fb_px, help="TrackerConfig.fb_px")
     ap.add_argument("--min-ncc", type=float, default=TrackerConfig.min_template_ncc,
                     help="TrackerConfig.min_template_ncc")
+    ap.add_argument("--monitor", default=None, metavar="RULE",
+                    help="a feature-monitoring rule of bench/monitor_rules.py instead of --min-ncc's floor")
     ap.add_argument("--huber-px", type=float, default=WindowConfig.huber_px, help="WindowConfig.huber_px")
     ap.add_argument("--outlier-px", type=float, default=WindowConfig.outlier_px, help="WindowConfig.outlier_px")
     ap.add_argument("--two-pass", type=float, default=None, metavar="CUT",
@@ -106,6 +108,10 @@ def main() -> int:
             images, K, _ = rotate_frames(list(images), K, a.rotate)
             H, W = images[0].shape[:2]
         truth = PinholeCamera(W, H, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+    if a.monitor:
+        from monitor_rules import install
+
+        install(a.monitor)
     if a.two_pass is not None:
         import two_pass
 

@@ -1,0 +1,84 @@
+"""Feature-monitoring rules other than the tracker's fixed NCC floor, patched onto WindowTracker for screens.
+
+The tracker ends a refined track when its patch's NCC with its birth template falls below
+`TrackerConfig.min_template_ncc`. Under sensor noise that floor depends on the patch's contrast: a perfectly
+tracked patch of grey-level std s correlates at about s^2 / (s^2 + noise^2), so a fixed floor ends accurate
+low-contrast tracks first (bench/NOTES.md "Session 28"). The rules here:
+
+- `floor:F`           the tracker's own rule at floor F (a check that the patch reproduces it);
+- `excess:TAU:FLOOR`  a track ends when its dissimilarity (1 - NCC) exceeds the one at its first refinement by
+                      more than TAU, or its NCC falls below FLOOR. The first refinement's dissimilarity holds the
+                      noise of both frames and little deformation, so the excess is what the patch changed since.
+
+Use: `install(rule)` in a process, or write a `selfcal` wrapper for the benches that start the CLI:
+
+    python bench/monitor_rules.py --rule excess:0.005:0.9 --bin /tmp/mon     # then bench_odometry_turn --bin /tmp/mon
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def install(rule: str) -> None:
+    """Patch WindowTracker._refine so that `rule` (see the module docstring) decides which refined tracks end."""
+    from selfcal_ros.core.calib import tracks
+    from selfcal_ros.core.calib.affine_klt import patch_offsets, template_ncc
+
+    kind, *args = rule.split(":")
+    if kind not in ("floor", "excess") or len(args) != (1 if kind == "floor" else 2):
+        raise SystemExit(f"unknown monitoring rule {rule!r}: floor:F or excess:TAU:FLOOR")
+    values = [float(v) for v in args]
+    refine = tracks.WindowTracker._refine
+
+    def ruled(self, grey: np.ndarray, ids: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        self.config.min_template_ncc = 0.0          # the tracker refines and keeps all; the rule below decides
+        out, keep = refine(self, grey, ids, pts)
+        have = [i for i, t in enumerate(ids.tolist()) if t in self._template]
+        if not have:
+            return out, keep
+        sel = [int(ids[i]) for i in have]
+        side = tracks.lk_params(self.config, grey.shape[1])["winSize"][0]
+        n = template_ncc(grey, np.stack([self._template[t] for t in sel]), patch_offsets(side), out[have],
+                         np.stack([self._warp[t] for t in sel]))
+        if kind == "floor":
+            keep[have] = n >= values[0]
+            return out, keep
+        first = self.__dict__.setdefault("_first_dissimilarity", {})
+        for t in [t for t in first if t not in self._template]:      # ended tracks' baselines go with them
+            del first[t]
+        d0 = np.array([first.setdefault(t, 1.0 - float(v)) for t, v in zip(sel, n)])
+        keep[have] = ((1.0 - n) <= d0 + values[0]) & (n >= values[1])
+        return out, keep
+
+    tracks.WindowTracker._refine = ruled
+
+
+def write_wrapper(rule: str, bin_dir: Path) -> Path:
+    """A `selfcal` executable in bin_dir that installs `rule` and runs the CLI -> its path."""
+    bin_dir.mkdir(parents=True, exist_ok=True)
+    exe = bin_dir / "selfcal"
+    exe.write_text(f"#!{sys.executable}\nimport sys\nsys.path.insert(0, {str(REPO / 'bench')!r})\n"
+                   f"import monitor_rules\nmonitor_rules.install({rule!r})\n"
+                   "from selfcal_ros.cli import main\nsys.exit(main())\n")
+    exe.chmod(0o755)
+    return exe
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rule", required=True, help="floor:F or excess:TAU:FLOOR")
+    ap.add_argument("--bin", required=True, help="folder for the selfcal wrapper")
+    a = ap.parse_args()
+    install(a.rule)                                  # fails here, not in every replay, on a bad rule
+    print(write_wrapper(a.rule, Path(a.bin)))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
