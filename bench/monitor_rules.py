@@ -12,7 +12,7 @@ low-contrast tracks first (bench/NOTES.md "Session 28"). The rules here:
 
 Use: `install(rule)` in a process, or write a `selfcal` wrapper for the benches that start the CLI:
 
-    python bench/monitor_rules.py --rule excess:0.005:0.9 --bin /tmp/mon     # then bench_odometry_turn --bin /tmp/mon
+    python bench/monitor_rules.py --rule floor:0.98 --affine-min-side 11 --bin /tmp/mon   # then /tmp/mon/selfcal replay
 """
 from __future__ import annotations
 
@@ -25,10 +25,20 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 
 
-def install(rule: str) -> None:
-    """Patch WindowTracker._refine so that `rule` (see the module docstring) decides which refined tracks end."""
+def install(rule: str, affine_min_side: int | None = None) -> None:
+    """Patch WindowTracker._refine so that `rule` (see the module docstring) decides which refined tracks end;
+    with `affine_min_side`, every tracker refines from that LK window up (11: at 640 px too)."""
     from selfcal_ros.core.calib import tracks
     from selfcal_ros.core.calib.affine_klt import patch_offsets, template_ncc
+
+    if affine_min_side is not None:
+        init = tracks.WindowTracker.__init__
+
+        def sized(self, *a, **k) -> None:
+            init(self, *a, **k)
+            self.config.affine_min_side = affine_min_side
+
+        tracks.WindowTracker.__init__ = sized
 
     kind, *args = rule.split(":")
     if kind not in ("floor", "excess") or len(args) != (1 if kind == "floor" else 2):
@@ -59,12 +69,13 @@ def install(rule: str) -> None:
     tracks.WindowTracker._refine = ruled
 
 
-def write_wrapper(rule: str, bin_dir: Path) -> Path:
-    """A `selfcal` executable in bin_dir that installs `rule` and runs the CLI -> its path."""
+def write_wrapper(rule: str, bin_dir: Path, affine_min_side: int | None = None) -> Path:
+    """A `selfcal` executable in bin_dir that installs `rule` (and `affine_min_side`) and runs the CLI -> its
+    path."""
     bin_dir.mkdir(parents=True, exist_ok=True)
     exe = bin_dir / "selfcal"
     exe.write_text(f"#!{sys.executable}\nimport sys\nsys.path.insert(0, {str(REPO / 'bench')!r})\n"
-                   f"import monitor_rules\nmonitor_rules.install({rule!r})\n"
+                   f"import monitor_rules\nmonitor_rules.install({rule!r}, {affine_min_side!r})\n"
                    "from selfcal_ros.cli import main\nsys.exit(main())\n")
     exe.chmod(0o755)
     return exe
@@ -74,9 +85,10 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rule", required=True, help="floor:F or excess:TAU:FLOOR")
     ap.add_argument("--bin", required=True, help="folder for the selfcal wrapper")
+    ap.add_argument("--affine-min-side", type=int, default=None, help="TrackerConfig.affine_min_side (11: 640 px)")
     a = ap.parse_args()
-    install(a.rule)                                  # fails here, not in every replay, on a bad rule
-    print(write_wrapper(a.rule, Path(a.bin)))
+    install(a.rule, a.affine_min_side)               # fails here, not in every replay, on a bad rule
+    print(write_wrapper(a.rule, Path(a.bin), a.affine_min_side))
     return 0
 
 

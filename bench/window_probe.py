@@ -43,6 +43,8 @@ def main() -> int:
     ap.add_argument("--track-age", type=int, default=8, help="TrackerConfig.max_track_age (where not refined)")
     ap.add_argument("--affine-age", type=int, default=12, help="TrackerConfig.affine_track_age")
     ap.add_argument("--no-affine", action="store_true", help="LK alone (TrackerConfig.affine_min_side 0)")
+    ap.add_argument("--affine-min-side", type=int, default=TrackerConfig.affine_min_side,
+                    help="TrackerConfig.affine_min_side: the smallest LK window that is refined (11 at 640 px)")
     ap.add_argument("--corners", type=int, default=600, help="TrackerConfig.max_corners")
     ap.add_argument("--fb-px", type=float, default=TrackerConfig.fb_px, help="TrackerConfig.fb_px")
     ap.add_argument("--min-ncc", type=float, default=TrackerConfig.min_template_ncc,
@@ -54,6 +56,8 @@ def main() -> int:
     ap.add_argument("--two-pass", type=float, default=None, metavar="CUT",
                     help="a second solve each round without the tracks above CUT px (bench/two_pass.py)")
     ap.add_argument("--kitti", action="store_true", help="the shared real KITTI frames instead (truth P_rect_02)")
+    ap.add_argument("--kitti-width", type=int, default=None, metavar="W",
+                    help="with --kitti: the frames resized to this width (640: the 640 px tracking path on real pixels)")
     ap.add_argument("--kitti-rotated", type=float, default=None, metavar="YAW",
                     help="the shared real KITTI frames through a +-YAW deg turn (bench_kitti_rotated.py)")
     ap.add_argument("--rotate", type=float, default=None, metavar="YAW",
@@ -92,6 +96,10 @@ def main() -> int:
         images = [cv2.cvtColor(cv2.imread(f), cv2.COLOR_BGR2RGB) for f in files]
         H, W = images[0].shape[:2]
         truth = PinholeCamera(W, H, 721.5377, 721.5377, 609.5593, 172.8540)
+        if a.kitti_width:
+            W, H = a.kitti_width, round(H * a.kitti_width / W)
+            images = [cv2.resize(im, (W, H), interpolation=cv2.INTER_AREA) for im in images]
+            truth = truth.scaled(W, H)
     else:
         f = {} if a.fx_ratio is None else {"fx": a.fx_ratio * a.W, "fy": a.fx_ratio * a.W}
         motion, N, W, H = a.motion, a.N, a.W, a.H
@@ -111,7 +119,7 @@ def main() -> int:
     if a.monitor:
         from monitor_rules import install
 
-        install(a.monitor)
+        install(a.monitor, a.affine_min_side)
     if a.two_pass is not None:
         import two_pass
 
@@ -122,7 +130,7 @@ def main() -> int:
     if a.refine is not None:
         start = DistortedPinhole.of(start, lens.with_radial(a.refine * lens.coeffs[0], a.refine * lens.coeffs[1]))
     tracking = TrackerConfig(max_track_age=a.track_age, max_corners=a.corners, affine_track_age=a.affine_age,
-                             affine_min_side=0 if a.no_affine else TrackerConfig.affine_min_side, fb_px=a.fb_px,
+                             affine_min_side=0 if a.no_affine else a.affine_min_side, fb_px=a.fb_px,
                              min_template_ncc=a.min_ncc)
     est.tracker = WindowTracker(tracking, est.window)
 
