@@ -9,6 +9,10 @@ low-contrast tracks first (bench/NOTES.md "Session 28"). The rules here:
 - `excess:TAU:FLOOR`  a track ends when its dissimilarity (1 - NCC) exceeds the one at its first refinement by
                       more than TAU, or its NCC falls below FLOOR. The first refinement's dissimilarity holds the
                       noise of both frames and little deformation, so the excess is what the patch changed since.
+- `weight:FLOOR:REF`  a track ends below FLOOR as the tracker's own rule, and no track ends for its NCC above it:
+                      instead each refined observation's pixel sigma in the window's bundle grows by
+                      sqrt((1 - NCC) / (1 - REF)) where NCC < REF (Huber threshold with it). Long tracks keep the
+                      window's shape; the dubious observations weigh less.
 
 Use: `install(rule)` in a process, or write a `selfcal` wrapper for the benches that start the CLI:
 
@@ -41,10 +45,12 @@ def install(rule: str, affine_min_side: int | None = None) -> None:
         tracks.WindowTracker.__init__ = sized
 
     kind, *args = rule.split(":")
-    if kind not in ("floor", "excess") or len(args) != (1 if kind == "floor" else 2):
-        raise SystemExit(f"unknown monitoring rule {rule!r}: floor:F or excess:TAU:FLOOR")
+    if kind not in ("floor", "excess", "weight") or len(args) != (1 if kind == "floor" else 2):
+        raise SystemExit(f"unknown monitoring rule {rule!r}: floor:F, excess:TAU:FLOOR or weight:FLOOR:REF")
     values = [float(v) for v in args]
     refine = tracks.WindowTracker._refine
+    if kind == "weight":
+        _weigh_observations(values[1])
 
     def ruled(self, grey: np.ndarray, ids: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         self.config.min_template_ncc = 0.0          # the tracker refines and keeps all; the rule below decides
@@ -56,8 +62,10 @@ def install(rule: str, affine_min_side: int | None = None) -> None:
         side = tracks.lk_params(self.config, grey.shape[1])["winSize"][0]
         n = template_ncc(grey, np.stack([self._template[t] for t in sel]), patch_offsets(side), out[have],
                          np.stack([self._warp[t] for t in sel]))
-        if kind == "floor":
+        if kind in ("floor", "weight"):
             keep[have] = n >= values[0]
+            if kind == "weight":
+                NCC.update({(t, self._kf_now): float(v) for t, v in zip(sel, n)})
             return out, keep
         first = self.__dict__.setdefault("_first_dissimilarity", {})
         for t in [t for t in first if t not in self._template]:      # ended tracks' baselines go with them
@@ -67,6 +75,36 @@ def install(rule: str, affine_min_side: int | None = None) -> None:
         return out, keep
 
     tracks.WindowTracker._refine = ruled
+
+
+NCC: dict[tuple[int, int], float] = {}     # (track id, keyframe) -> its refined NCC, for the `weight` rule
+
+
+def _weigh_observations(ref: float) -> None:
+    """Record the keyframe each tracker step is for, and give each bundle observation the pixel sigma its NCC
+    sets (the `weight` rule): GeneralSFMFactor2 gets a Huber noise model of its own per observation."""
+    import gtsam
+    from selfcal_ros.core.calib import tracks, window_ba
+
+    add = tracks.WindowTracker.add
+
+    def add_at(self, kf, *a, **k):
+        self._kf_now = kf
+        return add(self, kf, *a, **k)
+
+    tracks.WindowTracker.add = add_at
+    sfm = window_ba.CalKind.sfm_factor
+    base = window_ba.WindowConfig.huber_px / 1.345
+
+    def weighed(self, measured, noise, x, lm, k):
+        ncc = NCC.get((gtsam.Symbol(lm).index(), gtsam.Symbol(x).index()))
+        if ncc is not None and ncc < ref:
+            scale = float(np.sqrt((1.0 - ncc) / (1.0 - ref)))
+            noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(1.345),
+                                                   gtsam.noiseModel.Isotropic.Sigma(2, base * scale))
+        return sfm(self, measured, noise, x, lm, k)
+
+    window_ba.CalKind.sfm_factor = weighed
 
 
 def write_wrapper(rule: str, bin_dir: Path, affine_min_side: int | None = None) -> Path:
