@@ -9,6 +9,11 @@ low-contrast tracks first (bench/NOTES.md "Session 28"). The rules here:
 - `excess:TAU:FLOOR`  a track ends when its dissimilarity (1 - NCC) exceeds the one at its first refinement by
                       more than TAU, or its NCC falls below FLOOR. The first refinement's dissimilarity holds the
                       noise of both frames and little deformation, so the excess is what the patch changed since.
+- `delta:TAU`         a track ends when the misalignment its NCC drop amounts to exceeds TAU px (at 1242 px wide,
+                      scaled to the tracking width): sqrt(2 (var_T (1 - NCC) - noise_var) / mean |grad T|^2),
+                      with var_T and the gradient energy of its birth template, and noise_var the median
+                      dissimilarity var_T (1 - NCC) of the tracks at their first refinement (this keyframe's, else
+                      the last one). Contrast and texture scale drop out: the NCC drop is priced in pixels.
 - `weight:FLOOR:REF`  a track ends below FLOOR as the tracker's own rule, and no track ends for its NCC above it:
                       instead each refined observation's pixel sigma in the window's bundle grows by
                       sqrt((1 - NCC) / (1 - REF)) where NCC < REF (Huber threshold with it). Long tracks keep the
@@ -45,8 +50,8 @@ def install(rule: str, affine_min_side: int | None = None) -> None:
         tracks.WindowTracker.__init__ = sized
 
     kind, *args = rule.split(":")
-    if kind not in ("floor", "excess", "weight") or len(args) != (1 if kind == "floor" else 2):
-        raise SystemExit(f"unknown monitoring rule {rule!r}: floor:F, excess:TAU:FLOOR or weight:FLOOR:REF")
+    if kind not in ("floor", "excess", "weight", "delta") or len(args) != (1 if kind in ("floor", "delta") else 2):
+        raise SystemExit(f"unknown monitoring rule {rule!r}: floor:F, excess:TAU:FLOOR, delta:TAU or weight:FLOOR:REF")
     values = [float(v) for v in args]
     refine = tracks.WindowTracker._refine
     if kind == "weight":
@@ -67,6 +72,9 @@ def install(rule: str, affine_min_side: int | None = None) -> None:
             if kind == "weight":
                 NCC.update({(t, self._kf_now): float(v) for t, v in zip(sel, n)})
             return out, keep
+        if kind == "delta":
+            keep[have] = _delta_px(self, sel, n, side) * 1242.0 / grey.shape[1] <= values[0]
+            return out, keep
         first = self.__dict__.setdefault("_first_dissimilarity", {})
         for t in [t for t in first if t not in self._template]:      # ended tracks' baselines go with them
             del first[t]
@@ -75,6 +83,28 @@ def install(rule: str, affine_min_side: int | None = None) -> None:
         return out, keep
 
     tracks.WindowTracker._refine = ruled
+
+
+def _delta_px(tracker, sel: list[int], n: np.ndarray, side: int) -> np.ndarray:
+    """The misalignment (tracking px) that each refined track's NCC drop amounts to (the `delta` rule)."""
+    stats = tracker.__dict__.setdefault("_template_stats", {})   # track -> (variance, mean squared gradient, age 0)
+    for t in [t for t in stats if t not in tracker._template]:
+        del stats[t]
+    for t in sel:
+        if t not in stats:
+            T = tracker._template[t].reshape(side, side).astype(np.float64)
+            gy, gx = np.gradient(T)
+            stats[t] = [float(T.var()), float((gx[1:-1, 1:-1] ** 2 + gy[1:-1, 1:-1] ** 2).mean()), 0]
+    var = np.array([stats[t][0] for t in sel])
+    g2 = np.array([stats[t][1] for t in sel])
+    D = var * (1.0 - n)
+    first = np.array([stats[t][2] == 0 for t in sel])
+    for t in sel:
+        stats[t][2] += 1
+    if first.sum() >= 20:
+        tracker._noise_var = float(np.median(D[first]))
+    noise = getattr(tracker, "_noise_var", float(np.median(D)))
+    return np.sqrt(2.0 * np.maximum(0.0, D - noise) / np.maximum(g2, 1e-9))
 
 
 NCC: dict[tuple[int, int], float] = {}     # (track id, keyframe) -> its refined NCC, for the `weight` rule
