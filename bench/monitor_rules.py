@@ -38,7 +38,7 @@ def install(rule: str, affine_min_side: int | None = None) -> None:
     """Patch WindowTracker._refine so that `rule` (see the module docstring) decides which refined tracks end;
     with `affine_min_side`, every tracker refines from that LK window up (11: at 640 px too)."""
     from selfcal_ros.core.calib import tracks
-    from selfcal_ros.core.calib.affine_klt import patch_offsets, template_ncc
+    from track_truth import refined_ncc
 
     if affine_min_side is not None:
         init = tracks.WindowTracker.__init__
@@ -60,19 +60,16 @@ def install(rule: str, affine_min_side: int | None = None) -> None:
     def ruled(self, grey: np.ndarray, ids: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         self.config.min_template_ncc = 0.0          # the tracker refines and keeps all; the rule below decides
         out, keep = refine(self, grey, ids, pts)
-        have = [i for i, t in enumerate(ids.tolist()) if t in self._template]
+        have, sel, n = refined_ncc(self, grey, ids, out)
         if not have:
             return out, keep
-        sel = [int(ids[i]) for i in have]
-        side = tracks.lk_params(self.config, grey.shape[1])["winSize"][0]
-        n = template_ncc(grey, np.stack([self._template[t] for t in sel]), patch_offsets(side), out[have],
-                         np.stack([self._warp[t] for t in sel]))
         if kind in ("floor", "weight"):
             keep[have] = n >= values[0]
             if kind == "weight":
                 NCC.update({(t, self._kf_now): float(v) for t, v in zip(sel, n)})
             return out, keep
         if kind == "delta":
+            side = tracks.lk_params(self.config, grey.shape[1])["winSize"][0]
             keep[have] = _delta_px(self, sel, n, side) * 1242.0 / grey.shape[1] <= values[0]
             return out, keep
         first = self.__dict__.setdefault("_first_dissimilarity", {})

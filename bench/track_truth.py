@@ -141,24 +141,35 @@ def by_age(rows: np.ndarray, K: np.ndarray, max_age: int = 11) -> list[dict]:
     return out
 
 
+def refined_ncc(tracker, grey: np.ndarray, ids: np.ndarray, pts: np.ndarray
+                ) -> tuple[list[int], list[int], np.ndarray]:
+    """After WindowTracker._refine: the NCC of each refined track with its birth template at its refined point.
+    ids (N,), pts (N, 2) refined -> (indices into ids that have a template, their track ids, (M,) NCC)."""
+    from selfcal_ros.core.calib import tracks
+    from selfcal_ros.core.calib.affine_klt import patch_offsets, template_ncc
+
+    have = [i for i, t in enumerate(ids.tolist()) if t in tracker._template]
+    sel = [int(ids[i]) for i in have]
+    if not have:
+        return have, sel, np.zeros(0, np.float32)
+    side = tracks.lk_params(tracker.config, grey.shape[1])["winSize"][0]
+    n = template_ncc(grey, np.stack([tracker._template[t] for t in sel]), patch_offsets(side), pts[have],
+                     np.stack([tracker._warp[t] for t in sel]))
+    return have, sel, n
+
+
 def record_ncc() -> dict[tuple[int, int], float]:
     """Patch WindowTracker._refine to record each refined point's NCC with its birth template -> the record,
     (track id, keyframe serial) -> NCC (filled as the tracker runs; the serial is the keyframe here)."""
     from selfcal_ros.core.calib import tracks
-    from selfcal_ros.core.calib.affine_klt import patch_offsets, template_ncc
 
     seen: dict[tuple[int, int], float] = {}
     refine = tracks.WindowTracker._refine
 
     def recording(self, grey, ids, pts):
         out, keep = refine(self, grey, ids, pts)
-        have = [i for i, t in enumerate(ids.tolist()) if t in self._template]
-        if have:
-            side = tracks.lk_params(self.config, grey.shape[1])["winSize"][0]
-            sel = [int(ids[i]) for i in have]
-            n = template_ncc(grey, np.stack([self._template[t] for t in sel]), patch_offsets(side), out[have],
-                             np.stack([self._warp[t] for t in sel]))
-            seen.update({(t, self._serial): float(v) for t, v in zip(sel, n)})
+        _, sel, n = refined_ncc(self, grey, ids, out)
+        seen.update({(t, self._serial): float(v) for t, v in zip(sel, n)})
         return out, keep
 
     tracks.WindowTracker._refine = recording
