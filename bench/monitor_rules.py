@@ -1,7 +1,8 @@
 """Feature-monitoring rules other than the tracker's fixed NCC floor, patched onto WindowTracker for screens.
 
-The tracker ends a refined track when its patch's NCC with its birth template falls below
-`TrackerConfig.min_template_ncc`. Under sensor noise that floor depends on the patch's contrast: a perfectly
+The tracker ends a refined track by `TrackerConfig.max_misalignment_px` (the `delta` rule below, adopted in session
+29); before, when its patch's NCC with its birth template fell below a floor (`TrackerConfig.min_template_ncc`,
+0.95). Under sensor noise that floor depends on the patch's contrast: a perfectly
 tracked patch of grey-level std s correlates at about s^2 / (s^2 + noise^2), so a fixed floor ends accurate
 low-contrast tracks first (bench/NOTES.md "Session 28"). The rules here:
 
@@ -50,7 +51,8 @@ def install(rule: str, affine_min_side: int | None = None) -> None:
         tracks.WindowTracker.__init__ = sized
 
     kind, *args = rule.split(":")
-    if kind not in ("floor", "excess", "weight", "delta") or len(args) != (1 if kind in ("floor", "delta") else 2):
+    if kind not in ("floor", "excess", "weight", "delta", "agedelta", "both") or len(args) != (
+            1 if kind in ("floor", "delta", "agedelta") else 2):
         raise SystemExit(f"unknown monitoring rule {rule!r}: floor:F, excess:TAU:FLOOR, delta:TAU or weight:FLOOR:REF")
     values = [float(v) for v in args]
     refine = tracks.WindowTracker._refine
@@ -58,7 +60,11 @@ def install(rule: str, affine_min_side: int | None = None) -> None:
         _weigh_observations(values[1])
 
     def ruled(self, grey: np.ndarray, ids: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if kind == "both":          # the tracker's own two rules at once: floor F and misalignment TAU
+            self.config.min_template_ncc, self.config.max_misalignment_px = values
+            return refine(self, grey, ids, pts)
         self.config.min_template_ncc = 0.0          # the tracker refines and keeps all; the rule below decides
+        self.config.max_misalignment_px = 0.0
         out, keep = refine(self, grey, ids, pts)
         have, sel, n = refined_ncc(self, grey, ids, out)
         if not have:
@@ -68,9 +74,11 @@ def install(rule: str, affine_min_side: int | None = None) -> None:
             if kind == "weight":
                 NCC.update({(t, self._kf_now): float(v) for t, v in zip(sel, n)})
             return out, keep
+        if kind == "agedelta":
+            keep[have] = _age_delta(self, sel, n.astype(np.float64)) * 1242.0 / grey.shape[1] <= values[0]
+            return out, keep
         if kind == "delta":
-            side = tracks.lk_params(self.config, grey.shape[1])["winSize"][0]
-            keep[have] = _delta_px(self, sel, n, side) * 1242.0 / grey.shape[1] <= values[0]
+            keep[have] = self._misalignment(sel, n.astype(np.float64)) * 1242.0 / grey.shape[1] <= values[0]
             return out, keep
         first = self.__dict__.setdefault("_first_dissimilarity", {})
         for t in [t for t in first if t not in self._template]:      # ended tracks' baselines go with them
@@ -82,25 +90,20 @@ def install(rule: str, affine_min_side: int | None = None) -> None:
     tracks.WindowTracker._refine = ruled
 
 
-def _delta_px(tracker, sel: list[int], n: np.ndarray, side: int) -> np.ndarray:
-    """The misalignment (tracking px) that each refined track's NCC drop amounts to (the `delta` rule)."""
-    stats = tracker.__dict__.setdefault("_template_stats", {})   # track -> (variance, mean squared gradient, age 0)
-    for t in [t for t in stats if t not in tracker._template]:
-        del stats[t]
-    for t in sel:
-        if t not in stats:
-            T = tracker._template[t].reshape(side, side).astype(np.float64)
-            gy, gx = np.gradient(T)
-            stats[t] = [float(T.var()), float((gx[1:-1, 1:-1] ** 2 + gy[1:-1, 1:-1] ** 2).mean()), 0]
-    var = np.array([stats[t][0] for t in sel])
-    g2 = np.array([stats[t][1] for t in sel])
+def _age_delta(tracker, sel: list[int], n: np.ndarray) -> np.ndarray:
+    """The `agedelta` rule's misalignment (tracking px): as `delta`, with the noise's share taken per track age, the
+    median var_T (1 - NCC) of the refined tracks of that age (pooled with older ones below 20 tracks): the
+    dissimilarity an ordinary track has at that age, sensor noise and appearance change together."""
+    var = np.array([tracker._tstats[t][0] for t in sel])
+    g2 = np.array([tracker._tstats[t][1] for t in sel])
     D = var * (1.0 - n)
-    first = np.array([stats[t][2] == 0 for t in sel])
-    for t in sel:
-        stats[t][2] += 1
-    if first.sum() >= 20:
-        tracker._noise_var = float(np.median(D[first]))
-    noise = getattr(tracker, "_noise_var", float(np.median(D)))
+    age = np.array([tracker._serial - tracker._born.get(t, tracker._serial) for t in sel])
+    noise = np.full(len(sel), float(np.median(D)))
+    for a in np.unique(age):
+        pool = age == a if (age == a).sum() >= 20 else age >= a
+        if pool.sum() >= 20:
+            noise[age == a] = float(np.median(D[pool]))
+    tracker._unrefined.difference_update(sel)
     return np.sqrt(2.0 * np.maximum(0.0, D - noise) / np.maximum(g2, 1e-9))
 
 

@@ -34,7 +34,7 @@ else:
     seq = generate('corner', 51, int(sys.argv[2]), *SIZE, **K_ODOMETRY, **REALISM)
     images, K = seq.images, seq.K
     truth = PinholeCamera(SIZE[0], SIZE[1], K[0, 0], K[1, 1], K[0, 2], K[1, 2])
-est = WindowEstimator(); est.tracker = WindowTracker(TrackerConfig(min_template_ncc=0.0), est.window)
+est = WindowEstimator(); est.tracker = WindowTracker(TrackerConfig(min_template_ncc=0.0, max_misalignment_px=0.0), est.window)
 
 
 def depth(x: torch.Tensor) -> torch.Tensor:

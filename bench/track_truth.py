@@ -13,7 +13,7 @@ renderer's own sampling, not the tracker, then moves no texture between frames.
     python bench/track_truth.py [--motion turns] [--seed 21] [--W 1242] [--H 375] [--N 60] [--odometry-standin]
                                 [--aligned-mips] [--affine-min-side S] [--ncc] [--out F]
 
---ncc runs the tracker without its feature monitoring (min_template_ncc 0) and reports each refined observation's
+--ncc runs the tracker without its feature monitoring and reports each refined observation's
 correlation with its birth template against its error: by error band, and which floor would leave what out.
 """
 from __future__ import annotations
@@ -56,6 +56,8 @@ def pipeline_tracks(seq, every: int, affine_min_side: int | None = None, min_ncc
     truth = PinholeCamera(W, H, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
     est = WindowEstimator()
     given = {k: v for k, v in (("affine_min_side", affine_min_side), ("min_template_ncc", min_ncc)) if v is not None}
+    if min_ncc is not None:         # the NCC floor (0: no monitoring) in place of the misalignment rule
+        given["max_misalignment_px"] = 0.0
     if given:
         est.tracker = WindowTracker(TrackerConfig(**given), est.window)
 

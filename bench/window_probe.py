@@ -49,6 +49,8 @@ def main() -> int:
     ap.add_argument("--fb-px", type=float, default=TrackerConfig.fb_px, help="TrackerConfig.fb_px")
     ap.add_argument("--min-ncc", type=float, default=TrackerConfig.min_template_ncc,
                     help="TrackerConfig.min_template_ncc")
+    ap.add_argument("--max-misalign", type=float, default=TrackerConfig.max_misalignment_px,
+                    help="TrackerConfig.max_misalignment_px (0: the NCC floor alone)")
     ap.add_argument("--monitor", default=None, metavar="RULE",
                     help="a feature-monitoring rule of bench/monitor_rules.py instead of --min-ncc's floor")
     ap.add_argument("--huber-px", type=float, default=WindowConfig.huber_px, help="WindowConfig.huber_px")
@@ -131,7 +133,7 @@ def main() -> int:
         start = DistortedPinhole.of(start, lens.with_radial(a.refine * lens.coeffs[0], a.refine * lens.coeffs[1]))
     tracking = TrackerConfig(max_track_age=a.track_age, max_corners=a.corners, affine_track_age=a.affine_age,
                              affine_min_side=0 if a.no_affine else a.affine_min_side, fb_px=a.fb_px,
-                             min_template_ncc=a.min_ncc)
+                             min_template_ncc=a.min_ncc, max_misalignment_px=a.max_misalign)
     est.tracker = WindowTracker(tracking, est.window)
 
     def depth(x: torch.Tensor) -> torch.Tensor:

@@ -116,35 +116,62 @@ def test_template_ncc_is_one_for_the_same_patch_and_low_for_another():
     assert np.all(template_ncc(img, sample_templates(other, pts, off), off, pts, eye) < 0.5)
 
 
+OFF = TrackerConfig(min_template_ncc=0.0, max_misalignment_px=0.0)      # refinement without feature monitoring
+
+
+def _survivors(cfg: TrackerConfig, frames: list[np.ndarray], split_x: float = 600.0) -> tuple[float, float]:
+    """Share of the first keyframe's tracks left and right of split_x that are still alive after `frames`."""
+    tr = WindowTracker(cfg, 64)
+    f0 = tr.add(0, 0.0, frames[0])
+    left = {t for t, x in zip(f0.ids.tolist(), f0.pts[:, 0]) if x < split_x - 20}
+    right = {t for t, x in zip(f0.ids.tolist(), f0.pts[:, 0]) if x > split_x + 20}
+    for k, im in enumerate(frames[1:], 1):
+        ids = set(tr.add(k, 0.1 * k, im).ids.tolist())
+    return len(left & ids) / len(left), len(right & ids) / len(right)
+
+
+def _shifted(img: np.ndarray, dx: float, dy: float) -> np.ndarray:
+    return cv2.warpAffine(img, np.float32([[1, 0, dx], [0, 1, dy]]), img.shape[::-1])
+
+
 def test_a_track_whose_patch_stops_matching_its_birth_template_is_ended():
-    """Half the image shifts by (1.3, -0.8) px; in the right half another texture is blended in at 50 %. LK still
-    follows most of the right half (the old texture is half the signal), but those patches correlate about 0.7
-    with their birth templates: with the monitoring they end there, without it they go on. The left half goes on
-    either way."""
+    """The image shifts by (0.6, 0.3) px, then by (1.3, -0.8) px with another texture blended in at 50 % on the
+    right half. LK still follows most of the right half (the old texture is half the signal), but those patches
+    correlate about 0.7 with their birth templates: with the monitoring they end there, without it they go on.
+    The left half goes on either way."""
     img, other = _texture(0), _texture(7)
-    M = np.float32([[1, 0, 1.3], [0, 1, -0.8]])
-    cur = cv2.warpAffine(img, M, img.shape[::-1]).astype(np.float32)
-    blend = 0.5 * cur + 0.5 * cv2.warpAffine(other, M, img.shape[::-1]).astype(np.float32)
+    cur = _shifted(img, 1.3, -0.8).astype(np.float32)
+    blend = 0.5 * cur + 0.5 * _shifted(other, 1.3, -0.8).astype(np.float32)
     cur[:, 600:] = blend[:, 600:]
-    cur = np.clip(cur, 0, 255).astype(np.uint8)
-    alive = {}
-    for c in (0.0, TrackerConfig.min_template_ncc):
-        tr = WindowTracker(TrackerConfig(min_template_ncc=c), 64)
-        f0 = tr.add(0, 0.0, img)
-        left = {t for t, x in zip(f0.ids.tolist(), f0.pts[:, 0]) if x < 580}
-        right = {t for t, x in zip(f0.ids.tolist(), f0.pts[:, 0]) if x > 620}
-        ids = set(tr.add(1, 0.1, cur).ids.tolist())
-        alive[c] = (len(left & ids) / len(left), len(right & ids) / len(right))
-    assert TrackerConfig.min_template_ncc > 0
-    (left0, right0), (left1, right1) = alive[0.0], alive[TrackerConfig.min_template_ncc]
-    assert right0 > 0.8 and right1 < 0.05, alive
-    assert left0 > 0.9 and left1 > 0.9, alive
+    frames = [img, _shifted(img, 0.6, 0.3), np.clip(cur, 0, 255).astype(np.uint8)]
+    left0, right0 = _survivors(OFF, frames)
+    left1, right1 = _survivors(TrackerConfig(), frames)
+    assert right0 > 0.8 and right1 < 0.05, (right0, right1)
+    assert left0 > 0.9 and left1 > 0.9, (left0, left1)
+
+
+def test_the_misalignment_rule_keeps_accurate_low_contrast_tracks_that_an_ncc_floor_ends():
+    """Left half at a quarter of the contrast (grey-level std 7), sensor noise (sigma 3) in every frame, pure
+    shifts: every track is tracked right. An exact low-contrast patch correlates at about s^2 / (s^2 + noise^2)
+    under noise, so the 0.95 floor ends the whole left half; the misalignment rule prices the drop in pixels after
+    the noise's share (measured: 67 % of the left half kept, against none; the rest are patches whose little
+    texture cannot certify their position to 0.35 px under that noise). The right half goes on under both."""
+    img = _texture(0).astype(np.float32)
+    img[:, :600] = 128 + 0.25 * (img[:, :600] - 128)
+    rng = np.random.default_rng(3)
+    frames = [np.clip(_shifted(img, 0.7 * k, -0.4 * k) + rng.normal(0, 3.0, img.shape), 0, 255).astype(np.uint8)
+              for k in range(4)]
+    floor = _survivors(TrackerConfig(max_corners=3000, max_misalignment_px=0.0, min_template_ncc=0.95), frames)
+    delta = _survivors(TrackerConfig(max_corners=3000), frames)
+    assert floor[0] < 0.2 and floor[1] > 0.9, floor
+    assert delta[0] > 0.5 and delta[1] > 0.9, delta
 
 
 def test_the_monitoring_cuts_the_tail_of_tracking_errors():
     """The observations 1 px or more off the truth (corner seed 5 at 1242x375, movers, noise, exposure): under
-    half as many with the monitoring as without (measured: 2.6 % against 17.8 %; 0.3 px or more: 17 / 39 %).
-    The tail, not the bulk, is what biases the window's focal (tracks.py)."""
-    off = _true_errors(1242, 375, TrackerConfig(min_template_ncc=0.0))
+    half as many with the monitoring as without (measured: 4.8 % against 17.8 %; 0.3 px or more: 22 / 39 %; the
+    0.95 NCC floor of sessions 27-28: 2.6 / 17 % with 13 % fewer observations kept). The tail, not the bulk, is
+    what biases the window's focal (tracks.py)."""
+    off = _true_errors(1242, 375, OFF)
     on = _true_errors(1242, 375, TrackerConfig())
     assert (on >= 1.0).mean() < 0.5 * (off >= 1.0).mean(), ((on >= 1.0).mean(), (off >= 1.0).mean())

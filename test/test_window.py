@@ -269,8 +269,9 @@ def replays(tmp_path_factory) -> dict[str, dict]:
 
 def test_replay_with_movers_noise_and_exposure_at_kitti_size(replays):
     """Turns at 1242x375, seed 0, 15 % nominal, with 3 independently moving cars, sensor noise (2 grey levels) and a
-    drifting exposure (+-20 %). Measured: fx +0.71 %, cx +1.5 px (from -18 px), cy held at the nominal's +5.2 px
-    (seed 3, in bench/NOTES.md: fx +1.15 %, cx -1.9 px), 50 s."""
+    drifting exposure (+-20 %). Measured with the misalignment monitoring at 0.4 px (bench/NOTES.md, sessions
+    28-29): fx +0.11 %, cx +1.08 px (from -18 px), cy held at the nominal's +5.2 px; seeds 1-9 fx within 0.75 %,
+    cx within 3 px but seed 3's +3.24 px; 40 s."""
     r = replays["movers"]
     e = r["error"]
     assert abs(e["fx_pct"]) < 1.5 and abs(e["cx_px"]) < 3.0, r["final"]

@@ -9,7 +9,8 @@ Each new keyframe:
 - replenishment up to `max_corners`, away from the surviving tracks, at the full tracking resolution;
 - where LK's window is large enough (`affine_min_side`), each track's point is refined by fitting its birth
   template with an affine warp (affine_klt.py): LK's translated window errs where the scene deforms it;
-  a refined track whose patch no longer correlates with that template (`min_template_ncc`) ends there;
+  a refined track whose patch has drifted off that template by more than `max_misalignment_px` ends there (the
+  NCC drop priced in pixels, after the sensor noise's share; an NCC floor, `min_template_ncc`, is the option);
 - a track older than `max_track_age` keyframes (`affine_track_age` where refined) goes on under a new id
   (bounded KLT drift per landmark);
 - when no track survives (a cut, a cover), the window restarts at that keyframe.
@@ -79,14 +80,23 @@ class TrackerConfig:
     # +0.24). Its cost: turns at 1242x375 seeds 21 / 22, +0.62 / +0.79 % against LK's +0.15 / -0.31 (old patches
     # deform beyond affine on the S-curves: 0.8 px at age 11).
     affine_track_age: int = 12
-    # Where refined: a track whose patch correlates with its birth template below this (NCC, after the affine fit
-    # with gain and offset) is ended at that keyframe (Shi-Tomasi's feature monitoring). Why: the window's focal
-    # bias comes from the few percent of observations that are 0.3-4 px off (bench/NOTES.md "Session 25"); they
-    # pass the forward-backward and epipolar checks but no longer look like their birth patch. Measured on the
-    # odometry stand-in seed 33 (1241x376): observations >= 1 px off had a median NCC of 0.95, those < 0.3 px
-    # 0.996; leaving out those below 0.95 takes the >= 1 px share from 10.8 to 5.4 %, and the window's fx from
-    # +2.54 to +0.60 % (bench/NOTES.md "Session 27"). 0 = never.
-    min_template_ncc: float = 0.95
+    # Where refined: Shi-Tomasi's feature monitoring. Why: the window's focal bias comes from the few percent of
+    # observations that are 0.3-4 px off (bench/NOTES.md "Session 25"); they pass the forward-backward and epipolar
+    # checks but no longer look like their birth patch. A track ends at the keyframe where the misalignment that
+    # its patch's NCC drop (after the affine fit with gain and offset) amounts to exceeds this many pixels at
+    # `lk_reference_width`: delta = sqrt(2 (var_T (1 - NCC) - noise_var) / mean|grad T|^2), var_T and the gradient
+    # energy of its birth template, noise_var the median var_T (1 - NCC) of tracks at their first refinement.
+    # Why not a floor on the NCC: under noise a floor is a contrast test (an exact patch of std s correlates at
+    # s^2 / (s^2 + noise^2)): 0.98 ended 58 % of the accurate low-contrast observations and kept the worst tail,
+    # on high-contrast patches at NCC 0.974. Rank correlation with the true error: delta 0.56, 1 - NCC 0.23
+    # (stand-in seed 33 with noise). Through the replays (bench/NOTES.md "Sessions 28-29"): odometry stand-ins,
+    # median |fx| 0.71 % at the 0.95 floor, 0.27 % at 0.4 px (0.33 % at 0.3); turns with movers at 1242x375, seeds
+    # 0-9, every fx within 0.75 % (0.95: seed 2 +1.30 %), cx within 3 px on 9 of 10 (seed 3 +3.24). Its cost: real
+    # patches decorrelate beyond the noise, so real windows hold fewer tracks than at the 0.95 floor. 0 = not used.
+    max_misalignment_px: float = 0.4
+    # The older rule, where set: a refined track whose NCC with its birth template falls below this ends. 0 = not
+    # used (the 0.95 of sessions 27-28 took the stand-ins' >= 1 px share from 10.8 to 5.4 %).
+    min_template_ncc: float = 0.0
     # Each image is brought to one mean and contrast before tracking: LK assumes constant brightness, and real
     # cameras change exposure from frame to frame (a global gain is removed exactly).
     normalise: bool = True
@@ -119,6 +129,10 @@ class WindowTracker:
     undistort: Callable[[np.ndarray], np.ndarray] | None = None
     _template: dict[int, np.ndarray] = field(default_factory=dict)   # track -> (P,) its birth patch (affine only)
     _warp: dict[int, np.ndarray] = field(default_factory=dict)       # track -> (2, 2) its last linear warp
+    # track -> (variance, mean squared gradient) of its birth template, and whether it was refined yet (delta rule)
+    _tstats: dict[int, tuple[float, float]] = field(default_factory=dict)
+    _unrefined: set[int] = field(default_factory=set)
+    _noise_var: float | None = None     # var_T (1 - NCC) of an exactly tracked patch: the sensor noise's share
 
     def reset(self) -> None:
         self.frames.clear()
@@ -127,6 +141,9 @@ class WindowTracker:
         self._born.clear()
         self._template.clear()
         self._warp.clear()
+        self._tstats.clear()
+        self._unrefined.clear()
+        self._noise_var = None
 
     def affine(self, width: int) -> bool:
         """Whether tracks at this tracking width are refined against their birth templates."""
@@ -207,7 +224,7 @@ class WindowTracker:
     def _refine(self, grey: np.ndarray, ids: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """LK's points (N, 2) of tracks `ids` -> (the same refined against each track's birth template, (N,) bool
         keep). A track without a template, or whose fit fails, keeps LK's point; a track whose patch no longer
-        matches its birth template (NCC below `min_template_ncc`) is ended here (keep False)."""
+        matches its birth template (`max_misalignment_px`, `min_template_ncc`) is ended here (keep False)."""
         keep = np.ones(len(ids), bool)
         have = np.array([int(t) in self._template for t in ids.tolist()], bool)
         if not have.any():
@@ -222,17 +239,38 @@ class WindowTracker:
         pts[have] = p
         for t, a in zip(sel, A):
             self._warp[t] = a
-        if self.config.min_template_ncc > 0:
-            keep[have] = template_ncc(grey, T, offsets, p, A) >= self.config.min_template_ncc
+        cfg = self.config
+        if cfg.max_misalignment_px <= 0 and cfg.min_template_ncc <= 0:
+            return pts, keep
+        n = template_ncc(grey, T, offsets, p, A).astype(np.float64)
+        ok = n >= cfg.min_template_ncc
+        if cfg.max_misalignment_px > 0:
+            ok &= self._misalignment(sel, n) * cfg.lk_reference_width / grey.shape[1] <= cfg.max_misalignment_px
+        keep[have] = ok
         return pts, keep
+
+    def _misalignment(self, sel: list[int], n: np.ndarray) -> np.ndarray:
+        """Tracks `sel` with refined NCC n (N,) -> (N,) the misalignment in tracking px that the NCC drop amounts to
+        (TrackerConfig.max_misalignment_px). A misalignment d costs a patch about d^2 |grad T|^2 / 2 of dissimilarity
+        variance var_T (1 - NCC), on top of the noise's, which is the same for every patch."""
+        var = np.array([self._tstats[t][0] for t in sel])
+        g2 = np.array([self._tstats[t][1] for t in sel])
+        D = var * (1.0 - n)
+        first = np.array([t in self._unrefined for t in sel], bool)
+        self._unrefined.difference_update(sel)
+        if first.sum() >= 20:           # one keyframe apart from birth: what is left is the noise (and blur)
+            self._noise_var = float(np.median(D[first]))
+        noise = self._noise_var if self._noise_var is not None else float(np.median(D))
+        return np.sqrt(2.0 * np.maximum(0.0, D - noise) / np.maximum(g2, 1e-9))
 
     def _keep_templates(self, grey: np.ndarray, ids: np.ndarray, pts: np.ndarray) -> None:
         """Birth templates for the tracks that have none (new, or renewed under a new id), from this keyframe;
         those of ended tracks are dropped."""
         alive = set(ids.tolist())
-        for d in (self._template, self._warp):
+        for d in (self._template, self._warp, self._tstats):
             for t in [t for t in d if t not in alive]:
                 del d[t]
+        self._unrefined &= alive
         new = np.array([int(t) not in self._template for t in ids.tolist()], bool)
         if not new.any():
             return
@@ -241,6 +279,9 @@ class WindowTracker:
         for t, patch in zip(ids[new].tolist(), T):
             self._template[t] = patch
             self._warp[t] = np.eye(2, dtype=np.float32)
+            gy, gx = np.gradient(patch.reshape(side, side).astype(np.float64))
+            self._tstats[t] = (float(patch.var()), float((gx[1:-1, 1:-1] ** 2 + gy[1:-1, 1:-1] ** 2).mean()))
+            self._unrefined.add(t)
 
     def _renew_old(self, ids: np.ndarray, age: int) -> np.ndarray:
         """Track ids (N,) -> the same, with tracks `age` keyframes old or more given new ids (born now)."""
