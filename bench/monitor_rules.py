@@ -1,4 +1,4 @@
-"""Feature-monitoring rules other than the tracker's fixed NCC floor, patched onto WindowTracker for screens.
+"""Feature-monitoring rules for WindowTracker, patched on at run time for screens (the tracker's own is `delta`).
 
 The tracker ends a refined track by `TrackerConfig.max_misalignment_px` (the `delta` rule below, adopted in session
 29); before, when its patch's NCC with its birth template fell below a floor (`TrackerConfig.min_template_ncc`,
@@ -15,6 +15,10 @@ low-contrast tracks first (bench/NOTES.md "Session 28"). The rules here:
                       with var_T and the gradient energy of its birth template, and noise_var the median
                       dissimilarity var_T (1 - NCC) of the tracks at their first refinement (this keyframe's, else
                       the last one). Contrast and texture scale drop out: the NCC drop is priced in pixels.
+- `agedelta:TAU`      as `delta`, with the noise's share per track age: the median var_T (1 - NCC) of the refined
+                      tracks of that age (pooled with older ones below 20), so an ordinary track's appearance
+                      change at its age counts as noise (session 29: it thinned the real window more, not less).
+- `both:F:TAU`        the tracker's own two rules together: the NCC floor F and the misalignment TAU.
 - `weight:FLOOR:REF`  a track ends below FLOOR as the tracker's own rule, and no track ends for its NCC above it:
                       instead each refined observation's pixel sigma in the window's bundle grows by
                       sqrt((1 - NCC) / (1 - REF)) where NCC < REF (Huber threshold with it). Long tracks keep the
@@ -53,7 +57,8 @@ def install(rule: str, affine_min_side: int | None = None) -> None:
     kind, *args = rule.split(":")
     if kind not in ("floor", "excess", "weight", "delta", "agedelta", "both") or len(args) != (
             1 if kind in ("floor", "delta", "agedelta") else 2):
-        raise SystemExit(f"unknown monitoring rule {rule!r}: floor:F, excess:TAU:FLOOR, delta:TAU or weight:FLOOR:REF")
+        raise SystemExit(f"unknown monitoring rule {rule!r}: floor:F, excess:TAU:FLOOR, delta:TAU, agedelta:TAU, "
+                         "both:F:TAU or weight:FLOOR:REF")
     values = [float(v) for v in args]
     refine = tracks.WindowTracker._refine
     if kind == "weight":

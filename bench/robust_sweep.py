@@ -6,7 +6,8 @@ a plumb_bob lens held at the truth, and four starts of the start-independence te
 
 A screen: the package is unchanged, the variants are window_probe options (`--huber-px`, `--outlier-px`,
 `--two-pass`, `--min-ncc`). `default` is the package's defaults: since session 27 with the tracker's feature
-monitoring (session 26's sweep had none; `ncc-0` turns it off). Two probes at a time (2 cores).
+monitoring (session 26's sweep had none; `ncc-0` turns it off; since session 29 that monitoring is the misalignment
+rule, `delta-*` other thresholds, and `ncc-*` the NCC floor in its place). Two probes at a time (2 cores).
 """
 from __future__ import annotations
 
@@ -44,7 +45,9 @@ VARIANTS: dict[str, tuple[str, ...]] = {
     "two-pass-2.5": ("--two-pass", "2.5"),
     "huber-0.5-outlier-1.5": ("--huber-px", "0.5", "--outlier-px", "1.5"),
     "outlier-1.5": ("--outlier-px", "1.5"),
-    **{f"ncc-{c}": ("--min-ncc", c) for c in ("0", "0.9", "0.95", "0.97", "0.98")},
+    # the NCC floor alone (sessions 27-28's rule; ncc-0: no monitoring) and the misalignment rule's threshold
+    **{f"ncc-{c}": ("--min-ncc", c, "--max-misalign", "0") for c in ("0", "0.9", "0.95", "0.97", "0.98")},
+    **{f"delta-{c}": ("--max-misalign", c) for c in ("0.3", "0.5")},
 }
 LAST = re.compile(r"^kf (\d+) .*? fx ([+-][\d.]+)% cx ([+-][\d.]+) cy ([+-][\d.]+) sig ([\d.]+|inf)%")
 
