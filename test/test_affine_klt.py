@@ -154,8 +154,8 @@ def test_the_misalignment_rule_keeps_accurate_low_contrast_tracks_that_an_ncc_fl
     """Left half at a quarter of the contrast (grey-level std 7), sensor noise (sigma 3) in every frame, pure
     shifts: every track is tracked right. An exact low-contrast patch correlates at about s^2 / (s^2 + noise^2)
     under noise, so the 0.95 floor ends the whole left half; the misalignment rule prices the drop in pixels after
-    the noise's share (measured: 67 % of the left half kept, against none; the rest are patches whose little
-    texture cannot certify their position to 0.35 px under that noise). The right half goes on under both."""
+    the noise's share (measured: 77 % of the left half kept, against none; the rest are patches whose little
+    texture cannot certify their position to 0.4 px under that noise). The right half goes on under both."""
     img = _texture(0).astype(np.float32)
     img[:, :600] = 128 + 0.25 * (img[:, :600] - 128)
     rng = np.random.default_rng(3)
