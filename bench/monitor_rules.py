@@ -80,10 +80,12 @@ def install(rule: str, affine_min_side: int | None = None) -> None:
                 NCC.update({(t, self._kf_now): float(v) for t, v in zip(sel, n)})
             return out, keep
         if kind == "agedelta":
-            keep[have] = _age_delta(self, sel, n.astype(np.float64)) * 1242.0 / grey.shape[1] <= values[0]
+            scale = self.config.lk_reference_width / grey.shape[1]       # TAU is in px at the reference width
+            keep[have] = _age_delta(self, sel, n.astype(np.float64)) * scale <= values[0]
             return out, keep
         if kind == "delta":
-            keep[have] = self._misalignment(sel, n.astype(np.float64)) * 1242.0 / grey.shape[1] <= values[0]
+            scale = self.config.lk_reference_width / grey.shape[1]
+            keep[have] = self._misalignment(sel, n.astype(np.float64)) * scale <= values[0]
             return out, keep
         first = self.__dict__.setdefault("_first_dissimilarity", {})
         for t in [t for t in first if t not in self._template]:      # ended tracks' baselines go with them
