@@ -91,10 +91,13 @@ def test_tracks_at_1242_px_are_refined_and_closer_to_the_truth():
     assert refined < 0.7 * lk, (refined, lk)
 
 
-def test_no_refinement_at_640_px_and_templates_only_for_live_tracks():
+def test_refinement_from_640_px_up_and_templates_only_for_live_tracks():
+    """The refinement (and its monitoring) runs from an 11 px LK window up: 640 px wide (session 31: it makes cx
+    observable there), not below it (480 px wide: a 9 px window, never measured)."""
     tr = WindowTracker()
-    assert lk_params(tr.config, 640)["winSize"][0] < tr.config.affine_min_side
-    assert not tr.affine(640) and tr.track_age(640) == tr.config.max_track_age
+    assert lk_params(tr.config, 640)["winSize"][0] == 11 and tr.affine(640)
+    assert tr.track_age(640) == tr.config.affine_track_age
+    assert not tr.affine(480) and tr.track_age(480) == tr.config.max_track_age
     img = _texture(3)
     tr.add(0, 0.0, img)
     alive = set(tr.frames[-1].ids.tolist())

@@ -17,7 +17,7 @@ import pytest
 import yaml
 
 from conftest import REPO, run_cli
-from selfcal_ros.core.calib.tracks import FrameTracks, WindowTracker
+from selfcal_ros.core.calib.tracks import FrameTracks, TrackerConfig, WindowTracker
 from selfcal_ros.core.calib.window_ba import WindowBundle, WindowConfig, rotation_stats
 from selfcal_ros.core.cameras.pinhole import PinholeCamera
 from selfcal_ros.data.synthetic import generate
@@ -108,14 +108,15 @@ def test_exact_tracks_over_a_corner_converge_in_one_round_from_a_10_percent_low_
 def test_a_patch_that_moves_on_its_own_is_rejected(turns):
     """Two frames of a turn, with a textured 120x80 patch pasted 8 px further right and down in the second: the
     static tracks survive, and the epipolar RANSAC rejects the mover's. (A mover sliding along its epipolar lines
-    passes this check; the bundle's residual test after each solve is what rejects those.)"""
+    passes this check; the bundle's residual test after each solve is what rejects those.) The feature monitoring
+    is off: at a track's first refinement it also ends some static tracks (29 % here), which is not this check."""
     a, b = (cv2.cvtColor(turns.images[i], cv2.COLOR_RGB2GRAY) for i in (10, 11))
     patch = np.random.default_rng(1).integers(0, 255, (80, 120)).astype(np.uint8)
     patch = cv2.GaussianBlur(patch, (5, 5), 1.5)
     a, b = a.copy(), b.copy()
     a[60:140, 100:220] = patch
     b[68:148, 108:228] = patch
-    tr = WindowTracker()
+    tr = WindowTracker(TrackerConfig(max_misalignment_px=0.0))
     first = tr.add(0, 0.0, a)
     second = tr.add(1, 0.1, b)
     inside = (first.pts[:, 0] > 104) & (first.pts[:, 0] < 216) & (first.pts[:, 1] > 64) & (first.pts[:, 1] < 136)

@@ -69,11 +69,13 @@ class TrackerConfig:
     # noise) the two sizes tracked alike (0.09-0.10 px a pair).
     lk_window_px: int = 21
     lk_reference_width: int = 1242
-    # Affine refinement against the birth template where LK's window side is at least this (>= ~890 px wide at the
-    # reference 21 px). Why not below: at 640x192 (an 11 px window) it changed nothing measurable (window alone,
-    # turns seeds 0-2) while costing the fit; at 1242x375 it took the median error of observations 4+ keyframes
-    # old from 0.35 to 0.20 px (test_affine_klt; bench/NOTES.md "Session 22"). 0 = never.
-    affine_min_side: int = 15
+    # Affine refinement against the birth template where LK's window side is at least this (from ~560 px wide at
+    # the reference 21 px; 640x192 gives an 11 px window). At 1242x375 it took the median error of observations 4+
+    # keyframes old from 0.35 to 0.20 px (test_affine_klt; bench/NOTES.md "Session 22"). At 640x192 it is what
+    # makes cx observable, with the misalignment monitoring that needs it: turns replays, 15 % off, fresh seeds
+    # 14-17, fx -1.09 / +1.54 / +1.66 / +0.98 % with cx held 9.42 px off at a 15 px minimum, +0.20 / -0.07 /
+    # +0.85 / +0.35 % with cx within 2.3 px at 11 (bench/NOTES.md "Session 31"). 0 = never.
+    affine_min_side: int = 11
     # max_track_age where the refinement runs: anchored to its birth template, a track drifts less with age, and a
     # longer track sees more rotation. Measured, window alone (bench/NOTES.md "Session 22"), realistic corners
     # seeds 9 / 10: refined at 8 fx +1.48 / +2.56 %, at 12 -0.12 / +0.28 % (LK alone: 8 +2.79 / +1.24, 12 +1.03 /
@@ -129,7 +131,7 @@ class WindowTracker:
     undistort: Callable[[np.ndarray], np.ndarray] | None = None
     _template: dict[int, np.ndarray] = field(default_factory=dict)   # track -> (P,) its birth patch (affine only)
     _warp: dict[int, np.ndarray] = field(default_factory=dict)       # track -> (2, 2) its last linear warp
-    # track -> (variance, mean squared gradient) of its birth template, and whether it was refined yet (delta rule)
+    # track -> (variance, mean squared gradient) of its birth template; the tracks not refined yet (delta rule)
     _tstats: dict[int, tuple[float, float]] = field(default_factory=dict)
     _unrefined: set[int] = field(default_factory=set)
     _noise_var: float | None = None     # var_T (1 - NCC) of an exactly tracked patch: the sensor noise's share
@@ -276,11 +278,12 @@ class WindowTracker:
             return
         side = lk_params(self.config, grey.shape[1])["winSize"][0]
         T = sample_templates(grey, pts[new], patch_offsets(side))
-        for t, patch in zip(ids[new].tolist(), T):
+        gy, gx = np.gradient(T.reshape(-1, side, side).astype(np.float64), axis=(1, 2))
+        g2 = (gx[:, 1:-1, 1:-1] ** 2 + gy[:, 1:-1, 1:-1] ** 2).mean((1, 2))     # interior: no one-sided edges
+        for t, patch, v, g in zip(ids[new].tolist(), T, T.var(1).tolist(), g2.tolist()):
             self._template[t] = patch
             self._warp[t] = np.eye(2, dtype=np.float32)
-            gy, gx = np.gradient(patch.reshape(side, side).astype(np.float64))
-            self._tstats[t] = (float(patch.var()), float((gx[1:-1, 1:-1] ** 2 + gy[1:-1, 1:-1] ** 2).mean()))
+            self._tstats[t] = (v, g)
             self._unrefined.add(t)
 
     def _renew_old(self, ids: np.ndarray, age: int) -> np.ndarray:
