@@ -209,9 +209,10 @@ def test_a_pose_net_with_a_flipped_yaw_sign_runs_the_learned_focal_off_and_publi
     estimates. Measured: before session 31 the window accepted late, the learned focal settled at -18.7 % and the
     rounds whose geometric K would stand held with DISAGREEMENT. With the refinement at 640 px the window accepts
     from round 9; the learned path restarts from each published K and drifts from it (measured: +8.2 % off the
-    last published fx by the last round, +8.4 % off the truth; unflipped, on the same bag, it ends at -0.56 %, 0.8 %
-    off the published fx: bench/results/learned.json), still moving, so it vetoes nothing (a moving learned focal has no
-    minimum to argue from; the rule itself: test_a_disagreeing_learned_focal_holds_an_accept_and_says_why)."""
+    last published fx by the last round, +8.4 % off the truth; unflipped, on the same bag, it ends at -0.56 %,
+    0.8 % off the published fx: bench/results/learned.json), still moving, so it vetoes nothing (a moving learned
+    focal has no minimum to argue from). The rule's own test:
+    test_a_disagreeing_learned_focal_holds_an_accept_and_says_why."""
     import json
 
     import yaml

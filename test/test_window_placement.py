@@ -66,9 +66,9 @@ def test_a_fast_turn_with_movers_leaves_its_start_focal():
     translation for the essential matrix. Started at their predecessor's pose, the window's cost began each round
     at ~10^4 and K stayed at its start, +10.00 %, for every round of the clip (d411102^). From the rays' rotation
     every round's solve converges and K leaves its start. Where it lands is not this test's: measured at frame 23,
-    fx +2.30 % at d411102 and on the Intel Xeon of session 29, but +19.62 % on the AMD EPYC of session 31 (the same
-    code at 5c79d24: the rounds at frames 5-17 stay at +10.00..+9.87 %, then the solve jumps with fx marked
-    observed at a 0.53 % sigma; bench/NOTES.md "Session 31", an open problem of issue 15)."""
+    fx +2.30 % at d411102, within the former 5 % bar on the Intel Xeon of session 29, but +19.62 % on the AMD EPYC
+    of session 31 (the same code at 5c79d24: the rounds at frames 5-17 stay at +10.00..+9.87 %, then the solve jumps
+    with fx marked observed at a 0.53 % sigma; bench/NOTES.md "Session 31", an open problem of issue 15)."""
     seq = generate("corner", 24, 6, 1242, 375, movers=3, noise=2.0, exposure=0.2)
     K = seq.K
     truth = PinholeCamera(1242, 375, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
