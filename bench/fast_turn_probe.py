@@ -5,6 +5,8 @@ the evidence calls observed, and the solve's variance factor (bench/NOTES.md "Se
 fx +19.6 % on one machine and +2.3 % on another).
 
     python bench/fast_turn_probe.py [--frames 24]
+
+test_window_placement.py's fast-turn test runs `fast_turn()`.
 """
 from __future__ import annotations
 
@@ -13,28 +15,34 @@ import argparse
 import cv2
 import torch
 
-from selfcal_ros.core.calib.window_estimator import Evidence, WindowEstimator
+from selfcal_ros.core.calib.window_estimator import Evidence, NoEvidence, WindowEstimator
 from selfcal_ros.core.cameras.pinhole import PinholeCamera
 from selfcal_ros.core.keyframes import Keyframe
 from selfcal_ros.data.synthetic import generate
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--frames", type=int, default=24, help="the clip's length (the corner's turn spans it)")
-    a = ap.parse_args()
-    seq = generate("corner", a.frames, 6, 1242, 375, movers=3, noise=2.0, exposure=0.2)
+def fast_turn(frames: int = 24) -> tuple[PinholeCamera, PinholeCamera, list[Evidence | NoEvidence]]:
+    """-> (the truth, the start, each round's outcome) of the window estimator on the clip (see the docstring)."""
+    seq = generate("corner", frames, 6, 1242, 375, movers=3, noise=2.0, exposure=0.2)
     K = seq.K
     truth = PinholeCamera(1242, 375, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
     start = PinholeCamera(1242, 375, 1.1 * truth.fx, 1.1 * truth.fy, truth.cx - 12.2, truth.cy + 3.46)
     est = WindowEstimator()
     depth = lambda x: torch.full((len(x), 1, x.shape[2], x.shape[3]), 15.0)    # noqa: E731 (sets the scale only)
+    rounds = []
     for i, im in enumerate(seq.images):
         net = torch.from_numpy(cv2.resize(im, (320, 96))).permute(2, 0, 1).float() / 255
         est.push(Keyframe(i, 0.1 * i, net, grey=cv2.cvtColor(im, cv2.COLOR_RGB2GRAY)))
-        if i % 6 != 5:
-            continue
-        out = est.run_round(start, depth)
+        if i % 6 == 5:
+            rounds.append(est.run_round(start, depth))
+    return truth, start, rounds
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=24, help="the clip's length (the corner's turn spans it)")
+    truth, _, rounds = fast_turn(ap.parse_args().frames)
+    for i, out in zip(range(5, 10**6, 6), rounds):
         if not isinstance(out, Evidence):
             print(f"frame {i}: no evidence: {out.reason}")
             continue

@@ -6,16 +6,19 @@ that fixed (a synthetic corner with movers and noise at 1242x375) and one exact 
 this round lends no view to a new landmark until a solve has placed it."""
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import cv2
 import numpy as np
-import torch
 
 from selfcal_ros.core.calib.tracks import FrameTracks, TrackerConfig, WindowTracker, lk_params
 from selfcal_ros.core.calib.window_ba import WindowBundle
-from selfcal_ros.core.calib.window_estimator import Evidence, WindowEstimator
+from selfcal_ros.core.calib.window_estimator import Evidence
 from selfcal_ros.core.cameras.pinhole import PinholeCamera
-from selfcal_ros.core.keyframes import Keyframe
-from selfcal_ros.data.synthetic import generate
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+from fast_turn_probe import fast_turn  # noqa: E402
 
 
 def _pose(yaw_deg: float, t: tuple[float, float, float]) -> np.ndarray:
@@ -69,20 +72,8 @@ def test_a_fast_turn_with_movers_leaves_its_start_focal():
     fx +2.30 % at d411102, within the former 5 % bar on the Intel Xeon of session 29, but +19.62 % on the AMD EPYC
     of session 31 (the same code at 5c79d24: the rounds at frames 5-17 stay at +10.00..+9.87 %, then the solve jumps
     with fx marked observed at a 0.53 % sigma; bench/NOTES.md "Session 31", an open problem of issue 15)."""
-    seq = generate("corner", 24, 6, 1242, 375, movers=3, noise=2.0, exposure=0.2)
-    K = seq.K
-    truth = PinholeCamera(1242, 375, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
-    start = PinholeCamera(1242, 375, 1.1 * truth.fx, 1.1 * truth.fy, truth.cx - 12.2, truth.cy + 3.46)
-    est = WindowEstimator()
-    depth = lambda x: torch.full((len(x), 1, x.shape[2], x.shape[3]), 15.0)    # noqa: E731 (sets the scale only)
-    rounds = []
-    for i, im in enumerate(seq.images):
-        net = torch.from_numpy(cv2.resize(im, (320, 96))).permute(2, 0, 1).float() / 255
-        est.push(Keyframe(i, 0.1 * i, net, grey=cv2.cvtColor(im, cv2.COLOR_RGB2GRAY)))
-        if i % 6 == 5:
-            out = est.run_round(start, depth)
-            if isinstance(out, Evidence):
-                rounds.append(out)
+    _, start, outcomes = fast_turn()                 # bench/fast_turn_probe.py prints the same rounds
+    rounds = [r for r in outcomes if isinstance(r, Evidence)]
     assert len(rounds) == 4
     assert all(r.result.variance_factor < 1.0 for r in rounds), [r.result.variance_factor for r in rounds]
     assert max(abs(r.candidate.fx / start.fx - 1) for r in rounds) > 0.01, [r.candidate for r in rounds]
