@@ -4,7 +4,7 @@ adjustment (core/calib/window_ba.py) and its evidence for the gate (core/calib/w
 One real case of each: exact tracks give back the true K; a patch that moves on its own is rejected by the
 epipolar check; the solve is start-independent at 1242x375; replays with movers, noise and exposure, and over a
 corner, recalibrate a wrong nominal; the shared real KITTI and EuRoC frames publish nothing worse than the
-nominal; frames without texture hold with a reason. (Turns at 640x192 and straight driving: test_replay.py.)
+nominal; frames without texture hold with a reason; a held cy is solved as a nuisance through a large turn. (Turns at 640x192 and straight driving: test_replay.py.)
 Broad sweeps (seeds, starts, sizes) are in bench/, not here."""
 from __future__ import annotations
 
@@ -14,12 +14,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import torch
 import yaml
 
 from conftest import REPO, run_cli
 from selfcal_ros.core.calib.tracks import FrameTracks, TrackerConfig, WindowTracker
 from selfcal_ros.core.calib.window_ba import WindowBundle, WindowConfig, rotation_stats
+from selfcal_ros.core.calib.window_estimator import Evidence, WindowEstimator
 from selfcal_ros.core.cameras.pinhole import PinholeCamera
+from selfcal_ros.core.keyframes import Keyframe
 from selfcal_ros.data.synthetic import generate
 
 
@@ -342,3 +345,29 @@ def test_replay_shared_euroc_camera_standing_still_moves_nothing(tmp_path):
     assert all("no parallax" in g["reason"] or "not observable" in g["reason"] for g in r["gate"]), \
         [g["reason"] for g in r["gate"]]
     assert r["final"] == pytest.approx(r["initial"])
+
+
+def test_a_held_cy_is_solved_as_a_nuisance_through_a_large_turn_and_stays_unpublished():
+    """bench_odometry_turn's stand-in (seed 33: one 98 deg turn in 51 frames at 1241x376, 3 movers, noise,
+    exposure), the window estimator alone from 0.85 x f, cx +20 px, cy -10 px, a round every 5 keyframes. With
+    1-3 deg of pitch cy is never observed; held at -10 px in the solve it bent the focal: fx +1.07 % at the last
+    round (measured, nuisance off). Solved as a nuisance once the window has turned 20 deg (still unobserved, so
+    the gate keeps publishing the old cy): measured fx -0.07 %, cy +0.31 px at the last round."""
+    seq = generate("corner", 51, 33, 1241, 376, fx=718.856, fy=718.856, cx=607.1928, cy=185.2157, movers=3,
+                   noise=2.0, exposure=0.2)
+    K = seq.K
+    start = PinholeCamera(1241, 376, 0.85 * K[0, 0], 0.85 * K[1, 1], K[0, 2] + 20.0, K[1, 2] - 10.0)
+    est = WindowEstimator()
+    depth = lambda x: torch.full((len(x), 1, x.shape[2], x.shape[3]), 15.0)    # noqa: E731 (sets the scale only)
+    out = None
+    for i, im in enumerate(seq.images):
+        net = torch.from_numpy(cv2.resize(im, (320, 96))).permute(2, 0, 1).float() / 255
+        est.push(Keyframe(i, 0.1 * i, net, grey=cv2.cvtColor(im, cv2.COLOR_RGB2GRAY)))
+        if i % 5 == 4 or i == len(seq.images) - 1:
+            out = est.run_round(start, depth)
+    assert isinstance(out, Evidence), out
+    c = out.candidate
+    assert out.excitation["yaw"] > 20.0 and out.excitation["pitch"] < 5.0, out.excitation
+    assert not out.observed["cy"] and out.observed["fx"], (out.observed, out.why)
+    assert abs(c.fx / K[0, 0] - 1) < 0.005, c
+    assert abs(c.cy - K[1, 2]) < 3.0, c           # solved, from -10 px

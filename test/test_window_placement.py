@@ -6,6 +6,7 @@ that fixed (a synthetic corner with movers and noise at 1242x375) and one exact 
 this round lends no view to a new landmark until a solve has placed it."""
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 
@@ -13,9 +14,10 @@ import cv2
 import numpy as np
 
 from selfcal_ros.core.calib.tracks import FrameTracks, TrackerConfig, WindowTracker, lk_params
-from selfcal_ros.core.calib.window_ba import WindowBundle
+from selfcal_ros.core.calib.window_ba import WindowBundle, WindowConfig
 from selfcal_ros.core.calib.window_estimator import Evidence
 from selfcal_ros.core.cameras.pinhole import PinholeCamera
+from selfcal_ros.data.synthetic import generate
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 from fast_turn_probe import fast_turn  # noqa: E402
@@ -63,20 +65,21 @@ def test_a_keyframe_without_pnp_or_essential_starts_from_its_rays_rotation():
     assert ba._rotation_step(a, FrameTracks(2, 0.2, ids[:10], b_pts[:10]), K, set()) is None   # too few to fit
 
 
-def test_a_fast_turn_with_movers_leaves_its_start_focal():
+def test_a_fast_turn_with_movers_leaves_its_start_focal_and_lands_near_the_truth():
     """The first 24 frames of a synthetic corner (seed 6, 1242x375) with 3 moving cars, 2 grey levels of noise and
     +-20 % exposure, from fx +10 % and cx -12.2 px. Keyframes 8-10 have too few landmarks for PnP and too little
     translation for the essential matrix. Started at their predecessor's pose, the window's cost began each round
     at ~10^4 and K stayed at its start, +10.00 %, for every round of the clip (d411102^). From the rays' rotation
-    every round's solve converges and K leaves its start. Where it lands is not this test's: measured at frame 23,
-    fx +2.30 % at d411102, within the former 5 % bar on the Intel Xeon of session 29, but +19.62 % on the AMD EPYC
-    of session 31 (the same code at 5c79d24: the rounds at frames 5-17 stay at +10.00..+9.87 %, then the solve jumps
-    with fx marked observed at a 0.53 % sigma; bench/NOTES.md "Session 31", an open problem of issue 15)."""
-    _, start, outcomes = fast_turn()                 # bench/fast_turn_probe.py prints the same rounds
+    every round's solve converges and K leaves its start. The last round's warm solve then ran to fx +19.62 % with
+    a 0.53 % sigma on the AMD EPYC of session 31 (variance factor 0.087 against 0.019 the round before; +2.30 % on
+    session 29's Intel Xeon): solved again from scratch (WindowConfig.restart_variance_ratio), it ends at
+    fx +1.62 %, variance factor 0.018 (measured, bench/fast_turn_probe.py, session 32)."""
+    truth, start, outcomes = fast_turn()             # bench/fast_turn_probe.py prints the same rounds
     rounds = [r for r in outcomes if isinstance(r, Evidence)]
     assert len(rounds) == 4
     assert all(r.result.variance_factor < 1.0 for r in rounds), [r.result.variance_factor for r in rounds]
     assert max(abs(r.candidate.fx / start.fx - 1) for r in rounds) > 0.01, [r.candidate for r in rounds]
+    assert abs(rounds[-1].candidate.fx / truth.fx - 1) < 0.03, rounds[-1].candidate
 
 
 def test_the_lk_window_covers_the_same_angle_at_any_width():
@@ -114,3 +117,33 @@ def test_a_keyframe_posed_this_round_triangulates_nothing_until_a_solve_has_plac
     assert set(ba.points) == set(old.tolist())
     ba._place(tracker, nan_depth, {0, 1, 2, 3})             # keyframe 3 is now one of the window's solved poses
     assert set(ba.points) == set(range(200))
+
+
+def test_a_warm_window_in_a_far_worse_basin_is_solved_again_from_scratch():
+    """Exact tracks of a 30-frame turn (0.3 px noise), solved once; then every keyframe's stored pose is turned
+    25 deg off about a random axis, as if placed by a wrong chain. The warm solve from there fits far worse than
+    the round before (the control, restart off: more than twice its variance factor); the bundle then solves the
+    window from scratch at the round's start K and keeps that fit, which is as good as the first round's."""
+    from test_window import _exact_tracks, _far_depth
+
+    seq = generate("turns", 30, 0, 640, 192)
+    K = seq.K
+    start = PinholeCamera(640, 192, 1.05 * K[0, 0], 1.05 * K[1, 1], K[0, 2], K[1, 2])
+    rng = np.random.default_rng(3)
+    tracks = _exact_tracks(seq, 0.3, rng)
+    train = {f.kf for f in tracks.frames}
+    turns = [cv2.Rodrigues(a / np.linalg.norm(a) * np.radians(25.0))[0] for a in rng.normal(size=(len(train), 3))]
+    out = {}
+    for ratio in (math.inf, WindowConfig().restart_variance_ratio):
+        ba = WindowBundle(start, WindowConfig(restart_variance_ratio=ratio))
+        tr = WindowTracker(tracks.config, tracks.window, list(tracks.frames), set())
+        first = ba.solve(tr, _far_depth(seq), train)
+        assert first.ok and not first.restarted, first.reason
+        for kf, R in zip(sorted(ba.poses)[1:], turns):
+            ba.poses[kf][:3, :3] = R @ ba.poses[kf][:3, :3]
+        out[ratio] = (first, ba.solve(tr, _far_depth(seq), train))
+    first, warm = out[math.inf]
+    assert warm.ok and not warm.restarted and warm.variance_factor > 2.0 * first.variance_factor, warm
+    first, again = out[WindowConfig().restart_variance_ratio]
+    assert again.ok and again.restarted, again
+    assert again.variance_factor < 1.5 * first.variance_factor, (again.variance_factor, first.variance_factor)

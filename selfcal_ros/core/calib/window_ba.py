@@ -17,7 +17,7 @@ fixed at a given camera, and the held-out keyframes scored against that structur
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from typing import Callable
 
@@ -58,6 +58,13 @@ class WindowConfig:
     min_obs: int = 3                 # observations of a landmark in the solved keyframes
     outlier_px: float = 4.0          # a track with a residual above this after a solve is rejected
     aspect_tie: bool = True
+    # A warm-started round whose variance factor exceeds this many times the last adopted round's is solved again
+    # from scratch (poses, points and pair rotations placed anew at the round's start K); the fit with the lower
+    # variance factor is kept. Why: keyframes placed round by round at a wrong focal carry its rotation error, and a
+    # window that turns fast can settle into a basin far from the truth (measured: a synthetic corner with movers,
+    # 1242x375, 24 frames, from 1.1 x f: the fourth round ran from fx +9.9 % to +19.6 % with a 0.53 % sigma and
+    # its variance factor 0.019 -> 0.087; solved from scratch at the same start K: +1.6 %, variance 0.018).
+    restart_variance_ratio: float = 2.0
 
 
 @dataclass
@@ -76,6 +83,7 @@ class WindowResult:
     lens: LensDistortion | None = None       # the lens the solve ended at (refined k1, k2, or the held D)
     lens_cov: np.ndarray | None = None       # (2, 2) covariance of the refined (k1, k2), variance factor applied
     diverged: bool = False                   # not ok because the solve ran off (non-finite): nothing was adopted
+    restarted: bool = False                  # a poor warm fit was replaced by a solve from scratch (see WindowConfig)
 
 
 @dataclass(frozen=True)
@@ -357,6 +365,7 @@ class WindowBundle:
     _behind: Cheirality | None = field(default=None, init=False, repr=False)   # the solve in progress
     # (keyframe a, keyframe b) -> (fx, R_b_a at that focal) of consecutive keyframes (see `_pair_orientations`)
     _pair_rot: dict[tuple[int, int], tuple[float, np.ndarray]] = field(default_factory=dict, init=False, repr=False)
+    _last_var: float = field(default=math.nan, init=False, repr=False)   # variance factor of the last adopted solve
 
     def reset(self, camera: PinholeCamera | None = None) -> None:
         if camera is not None:
@@ -673,7 +682,30 @@ class WindowBundle:
     def solve(self, tracker: WindowTracker, depth_at: DepthAt, train_kf: set[int], free: tuple[str, ...] | None = None
               ) -> WindowResult:
         """One round over the training keyframes of the window; K starts at self.camera (tracking size). Parameters
-        not in `free` (default: all, fx fy cx cy and a refined lens' k1 k2) are held at their current values."""
+        not in `free` (default: all, fx fy cx cy and a refined lens' k1 k2) are held at their current values. A warm
+        round that fits far worse than the last one is solved again from scratch (`restart_variance_ratio`)."""
+        warm, ref = bool(self.poses), self._last_var
+        camera, kind, rejected = self.camera, self.kind, set(tracker.rejected)
+        res = self._solve_once(tracker, depth_at, train_kf, free)
+        if res.ok and warm and res.variance_factor > self.config.restart_variance_ratio * ref:
+            kept = (self.poses, self.points, self.priors, self._pair_rot, self.camera, self.kind, set(tracker.rejected))
+            self.poses, self.points, self.priors, self._pair_rot = {}, {}, {}, {}
+            self.camera, self.kind = camera, kind
+            tracker.rejected.clear()
+            tracker.rejected.update(rejected)
+            fresh = self._solve_once(tracker, depth_at, train_kf, free)
+            if fresh.ok and fresh.variance_factor < res.variance_factor:
+                res = replace(fresh, restarted=True)
+            else:
+                self.poses, self.points, self.priors, self._pair_rot, self.camera, self.kind, back = kept
+                tracker.rejected.clear()
+                tracker.rejected.update(back)
+        if res.ok:
+            self._last_var = res.variance_factor
+        return res
+
+    def _solve_once(self, tracker: WindowTracker, depth_at: DepthAt, train_kf: set[int],
+                    free: tuple[str, ...] | None) -> WindowResult:
         cfg = self.config
         free = (*PARAMS, *self.kind.names) if free is None else free
         w, h = self.camera.width, self.camera.height

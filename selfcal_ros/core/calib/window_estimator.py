@@ -71,6 +71,14 @@ class WindowEstimator:
     # cx -2.0 px). A hold by the marginal sigma instead (free within 2-4x the gate's limit) cost the start-
     # independence at 1242x375 (fx spread 0.36 %, cx 2.5 px over four starts).
     hold_unexcited: bool = True
+    # A principal-point coordinate still held (its own axis unexcited) is solved for once the window has turned
+    # this far about the other axis, as a nuisance: its evidence stays unobserved, so the gate keeps publishing its
+    # old value, but the solve no longer bends the focal around a wrong one. Why: a wrong cy held through a 98 deg
+    # turn biased the focal (measured, bench_odometry_turn's stand-in seed 33 from 0.85 x f, cx +20 px: cy 0 / -10 /
+    # +10 px off gave fx +0.29 / +1.03 / +1.49 %; solved as a nuisance from 20 deg of yaw: +0.03 / -0.11 % at
+    # -10 / +10, the solved cy within 0.5 px of the truth at the clip's end). S-curve turns (under 20 deg) are
+    # unchanged. inf = never.
+    nuisance_rotation_deg: float = 20.0
     config: WindowConfig = field(default_factory=WindowConfig)
     pause: Callable[[], None] | None = None    # handed to the bundle: called between solver iterations
     # The lens of the raw frames (the nominal's D), held while K is learned: see CalKind. Set it with set_lens.
@@ -249,6 +257,7 @@ class WindowEstimator:
         # k1, k2: like the focal they trade with (a radial change is nearly a focal change near the centre)
         need.update({n: max(yaw, pitch) for n in LENS_PARAMS if n in sigma})
         self._solvable = {n for n in sigma if need.get(n, 0.0) >= self.min_rotation_deg}
+        self._solvable |= {n for n, other in (("cy", yaw), ("cx", pitch)) if other >= self.nuisance_rotation_deg}
         if (self.aspect_tie or self.config.aspect_tie) and {"fx", "fy"} & self._solvable:
             self._solvable |= {"fx", "fy"}    # the bundle ties them: one focal, excited by either axis
         observed, why = {}, {}
