@@ -4,8 +4,8 @@ adjustment (core/calib/window_ba.py) and its evidence for the gate (core/calib/w
 One real case of each: exact tracks give back the true K; a patch that moves on its own is rejected by the
 epipolar check; the solve is start-independent at 1242x375; replays with movers, noise and exposure, and over a
 corner, recalibrate a wrong nominal; the shared real KITTI and EuRoC frames publish nothing worse than the
-nominal; frames without texture hold with a reason; a held cy is solved as a nuisance through a large turn. (Turns at 640x192 and straight driving: test_replay.py.)
-Broad sweeps (seeds, starts, sizes) are in bench/, not here."""
+nominal; frames without texture hold with a reason; a held cy is solved as a nuisance through a large turn.
+(Turns at 640x192 and straight driving: test_replay.py.) Broad sweeps (seeds, starts, sizes) are in bench/, not here."""
 from __future__ import annotations
 
 import json
