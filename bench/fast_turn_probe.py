@@ -1,8 +1,9 @@
 """The fast turn of test_window_placement.py, round by round: the window estimator alone on the first N frames of
 a synthetic corner (seed 6, 1242x375, 3 movers, 2 grey levels of noise, +-20 % exposure) from fx +10 %, cx
 -12.2 px, a round every 6 keyframes. Prints each round's fx error, cx error, 1-sigma (image px), which parameters
-the evidence calls observed, and the solve's variance factor (bench/NOTES.md "Session 31": the last round runs to
-fx +19.6 % on one machine and +2.3 % on another).
+the evidence calls observed, and the solve's variance factor (bench/NOTES.md "Session 31": the last round ran to
+fx +19.6 % on one machine and +2.3 % on another; "Session 32": with a poor warm fit solved again from scratch,
++1.6 %).
 
     python bench/fast_turn_probe.py [--frames 24]
 

@@ -3,7 +3,8 @@
 A keyframe that neither PnP nor the essential matrix can place (a fast turn: little translation for the rotation,
 the old landmarks out of view) starts from the rotation fitted to its tracks' rays; one real case of the stall
 that fixed (a synthetic corner with movers and noise at 1242x375) and one exact case of the fit. A keyframe placed
-this round lends no view to a new landmark until a solve has placed it."""
+this round lends no view to a new landmark until a solve has placed it. A warm window that fits far worse than the
+round before is solved again from scratch."""
 from __future__ import annotations
 
 import math
