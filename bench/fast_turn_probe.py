@@ -12,6 +12,7 @@ test_window_placement.py's fast-turn test runs `fast_turn()`.
 from __future__ import annotations
 
 import argparse
+from typing import Callable
 
 import cv2
 import torch
@@ -22,21 +23,27 @@ from selfcal_ros.core.keyframes import Keyframe
 from selfcal_ros.data.synthetic import generate
 
 
+def window_rounds(images, start: PinholeCamera, round_after: Callable[[int], bool]) -> list[Evidence | NoEvidence]:
+    """The window estimator alone over `images` (N, H, W, 3) uint8 from `start`, a round after each keyframe i
+    where round_after(i), the depth a constant 15 m (it sets the scale only) -> each round's outcome."""
+    est = WindowEstimator()
+    depth = lambda x: torch.full((len(x), 1, x.shape[2], x.shape[3]), 15.0)    # noqa: E731
+    rounds = []
+    for i, im in enumerate(images):
+        net = torch.from_numpy(cv2.resize(im, (320, 96))).permute(2, 0, 1).float() / 255
+        est.push(Keyframe(i, 0.1 * i, net, grey=cv2.cvtColor(im, cv2.COLOR_RGB2GRAY)))
+        if round_after(i):
+            rounds.append(est.run_round(start, depth))
+    return rounds
+
+
 def fast_turn(frames: int = 24) -> tuple[PinholeCamera, PinholeCamera, list[Evidence | NoEvidence]]:
     """-> (the truth, the start, each round's outcome) of the window estimator on the clip (see the docstring)."""
     seq = generate("corner", frames, 6, 1242, 375, movers=3, noise=2.0, exposure=0.2)
     K = seq.K
     truth = PinholeCamera(1242, 375, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
     start = PinholeCamera(1242, 375, 1.1 * truth.fx, 1.1 * truth.fy, truth.cx - 12.2, truth.cy + 3.46)
-    est = WindowEstimator()
-    depth = lambda x: torch.full((len(x), 1, x.shape[2], x.shape[3]), 15.0)    # noqa: E731 (sets the scale only)
-    rounds = []
-    for i, im in enumerate(seq.images):
-        net = torch.from_numpy(cv2.resize(im, (320, 96))).permute(2, 0, 1).float() / 255
-        est.push(Keyframe(i, 0.1 * i, net, grey=cv2.cvtColor(im, cv2.COLOR_RGB2GRAY)))
-        if i % 6 == 5:
-            rounds.append(est.run_round(start, depth))
-    return truth, start, rounds
+    return truth, start, window_rounds(seq.images, start, lambda i: i % 6 == 5)
 
 
 def main() -> int:

@@ -9,21 +9,23 @@ nominal; frames without texture hold with a reason; a held cy is solved as a nui
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
-import torch
 import yaml
 
 from conftest import REPO, run_cli
 from selfcal_ros.core.calib.tracks import FrameTracks, TrackerConfig, WindowTracker
 from selfcal_ros.core.calib.window_ba import WindowBundle, WindowConfig, rotation_stats
-from selfcal_ros.core.calib.window_estimator import Evidence, WindowEstimator
+from selfcal_ros.core.calib.window_estimator import Evidence
 from selfcal_ros.core.cameras.pinhole import PinholeCamera
-from selfcal_ros.core.keyframes import Keyframe
 from selfcal_ros.data.synthetic import generate
+
+sys.path.insert(0, str(REPO / "bench"))
+from fast_turn_probe import window_rounds  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -201,28 +203,15 @@ def test_frames_without_trackable_texture_hold_with_a_reason():
 def _solve_from(start: tuple[float, float, float]) -> PinholeCamera:
     """The window estimator alone over turns at 1242x375 (seed 3, 48 frames) from a start (focal scale, cx and cy
     offsets, px) -> its last candidate. The depth is a constant 15 m: the solve is depth-free."""
-    import torch
-
-    from selfcal_ros.core.calib.window_estimator import Evidence, WindowEstimator
-    from selfcal_ros.core.keyframes import Keyframe
-
     seq = generate("turns", 48, 3, 1242, 375)
     K = seq.K
     s, dcx, dcy = start
     cam = PinholeCamera(1242, 375, s * K[0, 0], s * K[1, 1], K[0, 2] + dcx, K[1, 2] + dcy)
-
-    def depth_fn(x: torch.Tensor) -> torch.Tensor:
-        return torch.full((len(x), 1, x.shape[2], x.shape[3]), 15.0)
-
-    est, ev = WindowEstimator(), None
-    for i, im in enumerate(seq.images):
-        net = torch.from_numpy(cv2.resize(im, (320, 96))).permute(2, 0, 1).float() / 255
-        est.push(Keyframe(i, 0.1 * i, net, grey=cv2.cvtColor(im, cv2.COLOR_RGB2GRAY)))
-        if i >= 5 and i % 3 == 2 or i == len(seq.images) - 1:
-            out = est.run_round(cam, depth_fn)
-            ev = out if isinstance(out, Evidence) else ev
-    assert ev is not None
-    return ev.candidate
+    last = len(seq.images) - 1
+    ev = [r for r in window_rounds(seq.images, cam, lambda i: i >= 5 and i % 3 == 2 or i == last)
+          if isinstance(r, Evidence)]
+    assert ev
+    return ev[-1].candidate
 
 
 def test_the_solve_is_start_independent_at_kitti_size():
@@ -357,14 +346,7 @@ def test_a_held_cy_is_solved_as_a_nuisance_through_a_large_turn_and_stays_unpubl
                    noise=2.0, exposure=0.2)
     K = seq.K
     start = PinholeCamera(1241, 376, 0.85 * K[0, 0], 0.85 * K[1, 1], K[0, 2] + 20.0, K[1, 2] - 10.0)
-    est = WindowEstimator()
-    depth = lambda x: torch.full((len(x), 1, x.shape[2], x.shape[3]), 15.0)    # noqa: E731 (sets the scale only)
-    out = None
-    for i, im in enumerate(seq.images):
-        net = torch.from_numpy(cv2.resize(im, (320, 96))).permute(2, 0, 1).float() / 255
-        est.push(Keyframe(i, 0.1 * i, net, grey=cv2.cvtColor(im, cv2.COLOR_RGB2GRAY)))
-        if i % 5 == 4 or i == len(seq.images) - 1:
-            out = est.run_round(start, depth)
+    out = window_rounds(seq.images, start, lambda i: i % 5 == 4 or i == 50)[-1]
     assert isinstance(out, Evidence), out
     c = out.candidate
     assert out.excitation["yaw"] > 20.0 and out.excitation["pitch"] < 5.0, out.excitation
