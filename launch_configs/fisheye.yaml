@@ -46,7 +46,7 @@ recalibrator:
     max_deviation: 0.3
     min_loss_gain: 0.0
     min_change: 0.001
-    min_change_sigmas: 1.0
+    min_change_sigmas: 0.5
     departure_sigmas: 2.5
     max_refine_sigmas: 5.0
     min_departure_gain: 0.003

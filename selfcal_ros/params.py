@@ -102,7 +102,7 @@ PARAMS: tuple[ParamSpec, ...] = (
               "yaw for fx, pitch for fy, any rotation for cx and cy", 0.0, 10.0),
     ParamSpec("min_change", 0.001, "Proposals closer than this (relative to fx) to the published K are held",
               0.0, 1.0),
-    ParamSpec("min_change_sigmas", 1.0, "Window estimator: a parameter moves only when the candidate is this many "
+    ParamSpec("min_change_sigmas", 0.5, "Window estimator: a parameter moves only when the candidate is this many "
               "(inflated) 1-sigmas away from its published value", 0.0, 100.0),
     ParamSpec("departure_sigmas", 2.5, "Window estimator: a parameter still at its nominal value leaves it only "
               "when the candidate is this many 1-sigmas away", 0.0, 100.0),

@@ -111,7 +111,7 @@ def test_candidate_at_another_resolution_is_rescaled():
 
 def test_per_parameter_evidence_moves_only_what_it_observes_beyond_its_sigma():
     """The window estimator's evidence: observed per parameter plus a 1-sigma in pixels. cy is unobserved and keeps
-    its value; cx is observed but within one sigma of the published value and keeps it too; the focal moves. When
+    its value; cx is observed but within half a sigma of the published value and keeps it too; the focal moves. When
     nothing is beyond its sigma, the hold says so (not a 0 % change)."""
     from selfcal_ros.core.gate import HoldReason
 
@@ -122,9 +122,9 @@ def test_per_parameter_evidence_moves_only_what_it_observes_beyond_its_sigma():
         d = gate.decide(GOOD, NOMINAL, TURN, lower_for(GOOD), observed=observed, sigma_px=sigma)
     assert d.accepted, d.reason
     assert d.camera.fx == GOOD.fx and d.camera.cx == NOMINAL.cx and d.camera.cy == NOMINAL.cy
-    near = PinholeCamera(640, 192, GOOD.fx + 1.0, GOOD.fy + 1.0, GOOD.cx, GOOD.cy)
+    near = PinholeCamera(640, 192, GOOD.fx + 0.8, GOOD.fy + 0.8, GOOD.cx, GOOD.cy)      # 0.4 sigma
     d = gate.decide(near, d.camera, TURN, lower_for(near), observed=observed, sigma_px=sigma)
-    assert not d.accepted and d.code == HoldReason.NO_CHANGE and "within 1 sigma" in d.reason, d.reason
+    assert not d.accepted and d.code == HoldReason.NO_CHANGE and "within 0.5 sigma" in d.reason, d.reason
 
 
 def test_leaving_the_nominal_takes_more_sigmas_and_a_real_A_B_gain_than_refining_an_accepted_K():

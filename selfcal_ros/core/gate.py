@@ -41,7 +41,11 @@ class GateConfig:
     aspect_tie: bool = True           # fy follows fx, so fy is observable whenever fx is
     min_change: float = 0.001         # proposals closer than this (relative to fx) to the published K are held
     max_uncertainty: float = 0.02     # largest 1-sigma of a changed parameter, relative to fx, where one is estimated
-    min_change_sigmas: float = 1.0    # with per-parameter sigmas: a parameter moves only this many sigmas away
+    # With per-parameter sigmas, an accepted parameter moves only when the candidate is this many (inflated)
+    # sigmas away. Why half a sigma, not one: the window's last rounds agree from every start, but a one-sigma
+    # band kept each start's published value wherever its last accept had left it (turns at 1242x375, four
+    # starts: final candidates within 0.01 px in cx, published values 1.24 px apart; bench/NOTES.md session 33).
+    min_change_sigmas: float = 0.5
     # Leaving the nominal (a parameter still at its nominal value) takes more evidence than refining an estimate
     # the gate accepted: a parameter departs only this many sigmas away, and the geometric A/B (with per-parameter
     # sigmas) must gain at least min_departure_gain. Why: from the true K, synthetic turns moved fx +5.2 % at
