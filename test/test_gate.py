@@ -127,6 +127,26 @@ def test_per_parameter_evidence_moves_only_what_it_observes_beyond_its_sigma():
     assert not d.accepted and d.code == HoldReason.NO_CHANGE and "within 0.5 sigma" in d.reason, d.reason
 
 
+def test_an_accepted_value_follows_a_candidate_past_half_a_sigma_and_not_closer():
+    """Refining an accepted K: a candidate 0.6 sigma from the published value is taken (the published K follows
+    the window's converged candidate), one 0.4 sigma away is held; the 1-sigma band held both (session 33: four
+    starts' final candidates agreed within 0.01 px in cx, their published values were 1.24 px apart)."""
+    from selfcal_ros.core.gate import HoldReason
+
+    observed = {"fx": True, "fy": True, "cx": True, "cy": False}
+    sigma = {"fx": 2.0, "fy": 2.0, "cx": 2.0, "cy": 3.0}
+    for cx_off, taken in ((1.2, True), (0.8, False)):               # 0.6 and 0.4 sigma
+        published = GOOD.with_values({"cx": GOOD.cx + cx_off})      # an accepted K: no longer the nominal's
+        gate = ConfidenceGate(GateConfig(), NOMINAL)
+        for _ in range(3):
+            d = gate.decide(GOOD, published, TURN, lower_for(GOOD), observed=observed, sigma_px=sigma)
+        assert d.accepted == taken, (cx_off, d.reason)
+        if taken:
+            assert d.camera.cx == GOOD.cx and d.camera.fx == GOOD.fx, d.camera
+        else:
+            assert d.code == HoldReason.NO_CHANGE and "within 0.5 sigma" in d.reason, d.reason
+
+
 def test_leaving_the_nominal_takes_more_sigmas_and_a_real_A_B_gain_than_refining_an_accepted_K():
     """With per-parameter sigmas, a parameter still at its nominal value departs only `departure_sigmas` away, and
     only when the geometric A/B gains `min_departure_gain`; an accepted estimate is refined at `min_change_sigmas`.

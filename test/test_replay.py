@@ -45,9 +45,9 @@ def replay(bag: Path, tmp: Path, *extra: str) -> dict:
 
 def test_turns_recalibrate_a_15_percent_short_nominal(tmp_path):
     """Seed 2, whose nominal is 15 % short, through the default (window) estimator with the report's plot (the
-    other seeds, both signs, are in bench/results/window.json). Measured: fx -0.08 %, cx +3.12 px (the nominal's
-    +9.4; observed at 640x192 since the refinement runs there, session 31), cy keeps the nominal's +2.7 px (1.4 deg
-    of pitch does not observe it). No published K has a parameter worse than the nominal's."""
+    other seeds, both signs, are in bench/results/window.json). Measured (session 33): fx +0.19 %, cx +2.56 px (the
+    nominal's +9.4; observed at 640x192 since the refinement runs there, session 31), cy keeps the nominal's +2.7 px
+    (1.4 deg of pitch does not observe it). No published K has a parameter worse than the nominal's."""
     r = replay(synth(tmp_path, "turns", 60, seed=2), tmp_path, "--params", SYNTH)
     assert abs(r["initial_error"]["fx_pct"]) == pytest.approx(15.0, abs=0.01)
     e, e0 = r["error"], r["initial_error"]
