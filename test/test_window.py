@@ -346,7 +346,8 @@ def test_a_held_cy_is_solved_as_a_nuisance_through_a_large_turn_and_stays_unpubl
                    noise=2.0, exposure=0.2)
     K = seq.K
     start = PinholeCamera(1241, 376, 0.85 * K[0, 0], 0.85 * K[1, 1], K[0, 2] + 20.0, K[1, 2] - 10.0)
-    out = window_rounds(seq.images, start, lambda i: i % 5 == 4 or i == 50)[-1]
+    last = len(seq.images) - 1
+    out = window_rounds(seq.images, start, lambda i: i % 5 == 4 or i == last)[-1]
     assert isinstance(out, Evidence), out
     c = out.candidate
     assert out.excitation["yaw"] > 20.0 and out.excitation["pitch"] < 5.0, out.excitation
