@@ -49,7 +49,8 @@ def main() -> int:
     doc = {"commit": commit, "command": "python bench/bench_corner_realism.py " + " ".join(sys.argv[1:]),
            "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "machine": cpu_model(),
            "loadavg": os.getloadavg(), "synth": " ".join(SYNTH),
-           # session 7, before the cross-axis rule was turned off (same bags, seeds 5-7): cy 4.3 / 6.6 px worse
+           # session 7, with the cross-axis rule on and session 7's front end (same bags, seeds 5-7): cy 4.3 /
+           # 6.6 px worse than the nominal. It was off from then until session 34.
            "before_cross_axis_off": {"5": {"fx_pct": -2.19, "cx_px": 0.10, "cy_px": -2.73},
                                      "6": {"fx_pct": 0.98, "cx_px": 4.51, "cy_px": 4.28},
                                      "7": {"fx_pct": 2.43, "cx_px": -0.17, "cy_px": 6.64}},

@@ -4,7 +4,8 @@ adjustment (core/calib/window_ba.py) and its evidence for the gate (core/calib/w
 One real case of each: exact tracks give back the true K; a patch that moves on its own is rejected by the
 epipolar check; the solve is start-independent at 1242x375; replays with movers, noise and exposure, and over a
 corner, recalibrate a wrong nominal; the shared real KITTI and EuRoC frames publish nothing worse than the
-nominal; frames without texture hold with a reason; a held cy is solved as a nuisance through a large turn.
+nominal; frames without texture hold with a reason; a held cy is solved as a nuisance through a large turn,
+and observed past 45 deg.
 (Turns at 640x192 and straight driving: test_replay.py.) Broad sweeps (seeds, starts, sizes) are in bench/, not here."""
 from __future__ import annotations
 
@@ -271,17 +272,17 @@ def test_replay_with_movers_noise_and_exposure_at_kitti_size(replays):
     _never_worse(r)
 
 
-def test_replay_corner_at_kitti_size_recalibrates_the_focal_and_cx_and_holds_cy(replays):
+def test_replay_corner_at_kitti_size_recalibrates_the_focal_and_the_principal_point(replays):
     """A synthetic corner like the held-back real KITTI turn: one 98 deg turn in 51 frames at 1242x375, from a
-    10 % wrong nominal (fx +10 %, cx -12.2 px, cy +3.5 px). The turn observes the focal and cx; with 1-3 deg of
-    pitch cy is not observed and keeps the nominal's value (the cross-axis rule is off: with movers and noise it
-    made cy worse than the nominal on two of three seeds, bench/NOTES.md session 7). Measured (session 6, cy then
-    free): fx -0.54 %, cx -2.59 px, 5 accepts, 55 s (bench/results/history/starts_corner.json has four other starts)."""
+    10 % wrong nominal (fx +10 %, cx -12.2 px, cy +3.5 px). The turn observes the focal and cx by its yaw and,
+    past 45 deg, cy too (1-3 deg of pitch alone would not). Measured (session 34): fx +0.05 %, cx +1.12 px,
+    cy +0.99 px, 4 accepts, 38 s; cy held below 45 deg (sessions 7-33) stayed at +3.46 px (session 6, cy free from
+    5 deg of rotation: fx -0.54 %, cx -2.59 px; bench/results/history/starts_corner.json has four other starts)."""
     r = replays["corner"]
-    e = r["error"]
+    e, e0 = r["error"], r["initial_error"]
     assert abs(e["fx_pct"]) < 1.0 and abs(e["cx_px"]) < 3.0, r["final"]
-    assert abs(r["initial_error"]["cx_px"]) > 10.0 and r["final"]["cx"] != pytest.approx(r["initial"]["cx"])
-    assert r["final"]["cy"] == pytest.approx(r["initial"]["cy"])      # cy held: 1-3 deg of pitch do not observe it
+    assert abs(e0["cx_px"]) > 10.0 and r["final"]["cx"] != pytest.approx(r["initial"]["cx"])
+    assert r["final"]["cy"] != pytest.approx(r["initial"]["cy"]) and abs(e["cy_px"]) < abs(e0["cy_px"]), r["final"]
     _never_worse(r)
     walls = [g["wall_s"] for g in r["gate"]]                       # bench_starts' time to the first accept
     assert walls[0] > 0 and walls == sorted(walls) and walls[-1] <= r["wall_s"]
@@ -336,21 +337,40 @@ def test_replay_shared_euroc_camera_standing_still_moves_nothing(tmp_path):
     assert r["final"] == pytest.approx(r["initial"])
 
 
-def test_a_held_cy_is_solved_as_a_nuisance_through_a_large_turn_and_stays_unpublished():
+def test_a_held_cy_is_solved_as_a_nuisance_from_20_deg_of_yaw_and_observed_from_45():
     """bench_odometry_turn's stand-in (seed 33: one 98 deg turn in 51 frames at 1241x376, 3 movers, noise,
     exposure), the window estimator alone from 0.85 x f, cx +20 px, cy -10 px, a round every 5 keyframes. With
-    1-3 deg of pitch cy is never observed; held at -10 px in the solve it bent the focal: fx +1.07 % at the last
-    round (measured, nuisance off). Solved as a nuisance once the window has turned 20 deg (still unobserved, so
-    the gate keeps publishing the old cy): measured fx -0.07 %, cy +0.31 px at the last round."""
+    1-3 deg of pitch cy is not observed by its own axis; held at -10 px in the solve it bent the focal: fx +1.07 %
+    at the last round (measured, nuisance off). From 20 deg of yaw it is solved as a nuisance (unobserved: the
+    gate keeps publishing the old cy); from 45 deg (`cross_rotation_deg`) the turn observes it."""
     seq = generate("corner", 51, 33, 1241, 376, fx=718.856, fy=718.856, cx=607.1928, cy=185.2157, movers=3,
                    noise=2.0, exposure=0.2)
     K = seq.K
     start = PinholeCamera(1241, 376, 0.85 * K[0, 0], 0.85 * K[1, 1], K[0, 2] + 20.0, K[1, 2] - 10.0)
     last = len(seq.images) - 1
-    out = window_rounds(seq.images, start, lambda i: i % 5 == 4 or i == last)[-1]
-    assert isinstance(out, Evidence), out
+    rounds = [r for r in window_rounds(seq.images, start, lambda i: i % 5 == 4 or i == last)
+              if isinstance(r, Evidence)]
+    mid = [r for r in rounds if 20.0 < r.excitation["yaw"] < 45.0]
+    assert mid and not any(r.observed["cy"] for r in mid), [(r.excitation, r.why) for r in mid]
+    out = rounds[-1]
     c = out.candidate
-    assert out.excitation["yaw"] > 20.0 and out.excitation["pitch"] < 5.0, out.excitation
-    assert not out.observed["cy"] and out.observed["fx"], (out.observed, out.why)
+    assert out.excitation["yaw"] > 45.0 and out.excitation["pitch"] < 5.0, out.excitation
+    assert out.observed["cy"] and out.observed["fx"], (out.observed, out.why)
     assert abs(c.fx / K[0, 0] - 1) < 0.005, c
-    assert abs(c.cy - K[1, 2]) < 3.0, c           # solved, from -10 px
+    assert abs(c.cy - K[1, 2]) < 3.0, c           # from -10 px
+
+
+@pytest.mark.parametrize("yaw, cross, seen", [(44.0, 45.0, False), (46.0, 45.0, True), (90.0, float("inf"), False)])
+def test_cy_is_observed_by_pitch_or_by_a_turn_past_cross_rotation_deg(yaw: float, cross: float, seen: bool):
+    """The evidence rule alone: 1.5 deg of pitch never observes cy, a yaw of `cross_rotation_deg` does (cx, on
+    its own axis, is observed throughout)."""
+    from selfcal_ros.core.calib.window_ba import WindowResult
+    from selfcal_ros.core.calib.window_estimator import WindowEstimator
+
+    cam = PinholeCamera(640, 192, 360.0, 360.0, 320.0, 96.0)
+    res = WindowResult(cam, {"fx": 0.5, "fy": 0.5, "cx": 0.2, "cy": 0.2}, {"yaw": yaw, "pitch": 1.5, "roll": 0.5},
+                       {"yaw": 2.0, "pitch": 0.1, "roll": 0.1}, 20, 400, 4000, 0.3, 1.0)
+    ev = WindowEstimator(cross_rotation_deg=cross)._evidence(res, cam.scaled(1280, 384), 10.0)
+    assert ev.observed["cx"] and ev.observed["fx"], ev.why
+    assert ev.observed["cy"] is seen, ev.why
+    assert seen or "deg of rotation" in ev.why["cy"]

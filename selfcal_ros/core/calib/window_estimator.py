@@ -55,8 +55,8 @@ class WindowEstimator:
     max_sigma_focal: float = 0.01        # 1-sigma of the focal relative to it
     max_sigma_px: float = 4.0            # 1-sigma of cx, cy in image pixels
     aspect_tie: bool = True
-    # A turn this large also observes the other principal-point coordinate (see _evidence). Off by default.
-    cross_rotation_deg: float = math.inf
+    # A turn this large also observes the other principal-point coordinate (see _evidence). inf = never.
+    cross_rotation_deg: float = 45.0
     # The marginal sigma assumes unbiased tracks. Measured on synthetic turns (640x192, 60 frames, 15 % nominal,
     # seeds 0-5 and 11, tracks renewed every 8 keyframes): |error| / sigma of fx at most 1.3, of cx up to 2.7 and
     # of cy up to 3.4 (KLT drift along the weak directions). Sigmas are reported this many times larger, so that
@@ -246,10 +246,12 @@ class WindowEstimator:
         # with a 1.4 px sigma: so the principal point needs rotation about its own axis.
         # A large turn is the exception: over a corner (synthetic, 1242x375, 98 deg of yaw, 1.2-2.7 deg of pitch,
         # seeds 0, 1, 2, 4 from 0.9 or 1.1 x f) cy came within 2.7 px with a 1.5-4 px sigma, through the perspective
-        # terms; `cross_rotation_deg` of rotation about one axis could therefore also observe the other coordinate.
-        # Off by default: with 3 movers, 2 grey levels of noise and +-20 % exposure (corner seeds 5, 6, 7, 10 %
-        # nominal), the accepted cy was 2.7 / 4.3 / 6.6 px off at an inflated sigma of 2.2-3.9 px, worse than the
-        # nominal's 3.5 px in two of three (bench/NOTES.md, session 7). Unobserved, cy keeps its published value.
+        # terms, so `cross_rotation_deg` of rotation about one axis also observes the other coordinate. Session 7
+        # turned it off (movers, noise and exposure: corner seeds 5-7 published cy 2.7 / 4.3 / 6.6 px off, worse
+        # than the nominal's 3.5 px in two of three). Back on since session 34, once the track front end (affine
+        # refinement, misalignment monitoring) and the cy nuisance solve were in: corner seeds 5-9 then ended cy
+        # -1.3 / -1.0 / +0.7 / -0.4 / +0.6 px from +-3.5, and the 16 turn stand-ins within 1.5 px from 4-10 px off
+        # (bench/NOTES.md, sessions 33-34). Below it, cy keeps its published value.
         cross = self.cross_rotation_deg
         need = {"fx": (max(yaw, pitch) if self.aspect_tie else yaw), "fy": (max(yaw, pitch) if self.aspect_tie
                 else pitch), "cx": yaw if pitch < cross else max(yaw, pitch),
