@@ -20,8 +20,8 @@ import yaml
 
 from conftest import REPO, run_cli
 from selfcal_ros.core.calib.tracks import FrameTracks, TrackerConfig, WindowTracker
-from selfcal_ros.core.calib.window_ba import WindowBundle, WindowConfig, rotation_stats
-from selfcal_ros.core.calib.window_estimator import Evidence
+from selfcal_ros.core.calib.window_ba import WindowBundle, WindowConfig, WindowResult, rotation_stats
+from selfcal_ros.core.calib.window_estimator import Evidence, WindowEstimator
 from selfcal_ros.core.cameras.pinhole import PinholeCamera
 from selfcal_ros.data.synthetic import generate
 
@@ -352,6 +352,7 @@ def test_a_held_cy_is_solved_as_a_nuisance_from_20_deg_of_yaw_and_observed_from_
               if isinstance(r, Evidence)]
     mid = [r for r in rounds if 20.0 < r.excitation["yaw"] < 45.0]
     assert mid and not any(r.observed["cy"] for r in mid), [(r.excitation, r.why) for r in mid]
+    assert abs(mid[-1].candidate.cy - K[1, 2]) < 5.0, mid[-1].candidate      # solved (unpublished), from -10 px
     out = rounds[-1]
     c = out.candidate
     assert out.excitation["yaw"] > 45.0 and out.excitation["pitch"] < 5.0, out.excitation
@@ -364,9 +365,6 @@ def test_a_held_cy_is_solved_as_a_nuisance_from_20_deg_of_yaw_and_observed_from_
 def test_cy_is_observed_by_pitch_or_by_a_turn_past_cross_rotation_deg(yaw: float, cross: float, seen: bool):
     """The evidence rule alone: 1.5 deg of pitch never observes cy, a yaw of `cross_rotation_deg` does (cx, on
     its own axis, is observed throughout)."""
-    from selfcal_ros.core.calib.window_ba import WindowResult
-    from selfcal_ros.core.calib.window_estimator import WindowEstimator
-
     cam = PinholeCamera(640, 192, 360.0, 360.0, 320.0, 96.0)
     res = WindowResult(cam, {"fx": 0.5, "fy": 0.5, "cx": 0.2, "cy": 0.2}, {"yaw": yaw, "pitch": 1.5, "roll": 0.5},
                        {"yaw": 2.0, "pitch": 0.1, "roll": 0.1}, 20, 400, 4000, 0.3, 1.0)
