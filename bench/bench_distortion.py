@@ -9,6 +9,7 @@ camera-2 lens (k3 -0.068), D held, seed 5 at 640x192 and seed 22 at 1242x375. Wr
 bench/results/distortion.json with the commit, command, date, machine and load.
 
     python bench/bench_distortion.py [--no-colmap] [--out FILE]
+    python bench/bench_distortion.py --refine-seeds 5 6 7 8 9 --out FILE   # only the refine runs, other 640 seeds
 """
 from __future__ import annotations
 
@@ -25,7 +26,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "bench"))
 from bench_starts import _replay  # noqa: E402
 from colmap import KEYS, run_colmap  # noqa: E402
-from measure import cpu_model  # noqa: E402
+from measure import cpu_model, last_sigma_fx_pct  # noqa: E402
 
 CASES = ((0, 640, 192), (1, 640, 192), (2, 640, 192), (3, 640, 192), (4, 640, 192), (21, 1242, 375))
 # KITTI's raw camera-2 lens (calib_cam_to_cam D_02, k3 != 0: Cal3DS2 holds its two-term fit, the rest is a
@@ -40,6 +41,8 @@ K1_SCALE = 0.7               # refine: the nominal's k1 30 % off
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--no-colmap", action="store_true")
+    ap.add_argument("--refine-seeds", type=int, nargs="*", default=None,
+                    help="only the refine runs, on these 640x192 seeds (no D-held, D-ignored, COLMAP or k3 cases)")
     ap.add_argument("--out", default=str(REPO / "bench" / "results" / "distortion.json"))
     args = ap.parse_args()
     from selfcal_ros.core.cameras.distorted import LensDistortion
@@ -55,7 +58,8 @@ def main() -> int:
         doc["recalibrator"]["ros__parameters"]["refine_distortion"] = True
         refine_params = tmp / "refine.yaml"
         refine_params.write_text(yaml.safe_dump(doc))
-        for seed, w, h in CASES:
+        cases = CASES if args.refine_seeds is None else tuple((s, 640, 192) for s in args.refine_seeds)
+        for seed, w, h in cases:
             seq = generate("turns", 60, seed, w, h, distortion=lens)
             K = seq.K
             truth = {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2]}
@@ -65,15 +69,18 @@ def main() -> int:
             row: dict = {"seed": seed, "size": [w, h], "d": list(D)}
             runs = [("selfcal_d_held", lens, None, "synthetic.yaml"),
                     ("selfcal_refine", lens, lens.with_radial(K1_SCALE * D[0], D[1]), str(refine_params))]
-            if seed in FULL:
+            if args.refine_seeds is not None:
+                runs = runs[1:]
+            elif seed in FULL:
                 runs.append(("selfcal_d_ignored", None, None, "synthetic.yaml"))
             for name, d, nominal_d, params in runs:
                 seq.distortion, seq.distortion_nominal = d, nominal_d    # what the bag's camera_infos say
                 r, wall = _replay(write_bag(seq, tmp / f"{name}_{seed}.mcap", overwrite=True),
                                   tmp / f"{name}_{seed}.json", params)
                 row[name] = {"error": r["error"], "accepted": sum(g["accepted"] for g in r["gate"]),
-                             "wall_s": round(wall, 1), "reason": r["reason"][:120], "published_d": r["distortion"]}
-            if not args.no_colmap and seed in FULL:
+                             "wall_s": round(wall, 1), "reason": r["reason"][:120], "published_d": r["distortion"],
+                             "sigma_fx_pct": last_sigma_fx_pct(r)}
+            if not args.no_colmap and seed in FULL and args.refine_seeds is None:
                 nominal = {"fx": seq.K_nominal[0, 0], "fy": seq.K_nominal[1, 1], "cx": K[0, 2], "cy": K[1, 2]}
                 for model in ("OPENCV", "PINHOLE"):
                     c = run_colmap(seq.images, nominal, truth, tmp / f"colmap_{model}_{seed}", timeout_s=900.0,
@@ -85,7 +92,7 @@ def main() -> int:
             print(json.dumps(row), flush=True)
             rows.append(row)
         k3 = LensDistortion("plumb_bob", KITTI_D)
-        for seed, w, h in K3_CASES:
+        for seed, w, h in (K3_CASES if args.refine_seeds is None else ()):
             # KITTI raw's own focal-to-width ratio (959.8 / 1392): at the rectified K the image corners lie past
             # where this lens' radial profile turns back (r_d max 0.81)
             seq = generate("turns", 60, seed, w, h, fx=0.69 * w, fy=0.69 * w, distortion=k3)

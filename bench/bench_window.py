@@ -27,7 +27,7 @@ import yaml
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 sys.path.insert(0, str(REPO / "bench"))
-from measure import write_results  # noqa: E402
+from measure import last_sigma_fx_pct, write_results  # noqa: E402
 
 KITTI = REPO.parent / "shared" / "data" / "kitti_raw_2011_09_26_sfnd78" / "2011_09_26" / "2011_09_26_drive_sfnd_sync"
 
@@ -67,10 +67,7 @@ def _replay(bag: Path, params: Path, tmp: Path) -> dict:
     r = json.loads(report.read_text())
     ms = [g["excitation"].get("ms_per_keyframe") for g in r["gate"] if g.get("excitation")]
     ms = [m for m in ms if m is not None]
-    last = r["gate"][-1] if r["gate"] else {}
-    sigma_px = (last.get("excitation") or {}).get("sigma_fx_px")
-    # the last round's focal 1-sigma (the estimator's, inflated as the gate reads it) and the error in sigmas
-    sigma = 100 * sigma_px / last["candidate"]["fx"] if sigma_px else None
+    sigma = last_sigma_fx_pct(r)
     return {"error": r["error"], "initial_error": r.get("initial_error"), "accepted": sum(g["accepted"] for g in r["gate"]),
             "rounds": len(r["gate"]), "worse_than_nominal": _worse(r), "wall_s": round(time.perf_counter() - t0, 1),
             "ms_per_keyframe_median": float(np.median(ms)) if ms else None,

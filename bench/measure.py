@@ -125,6 +125,14 @@ def run_pool(fn, specs: list, workers: int = 2, hide: tuple[str, ...] = ()) -> l
     return rows
 
 
+def last_sigma_fx_pct(report: dict) -> float | None:
+    """A replay report's last-round focal 1-sigma (the window estimator's, inflated as the gate reads it), % of the
+    round's fx; None when no round gave one."""
+    last = report["gate"][-1] if report.get("gate") else {}
+    px = (last.get("excitation") or {}).get("sigma_fx_px")
+    return 100 * px / last["candidate"]["fx"] if px else None
+
+
 def write_results(out: str | Path, script: str, **body) -> None:
     """bench/results JSON: results_header(script) then `body`, written to `out`."""
     Path(out).write_text(json.dumps({**results_header(script), **body}, indent=1) + "\n")
