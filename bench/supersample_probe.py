@@ -6,7 +6,10 @@ Both bags share the seed's scene, trajectory and nominal error (15 %); the downs
 halved with the pixel-centre shift ((c - 0.5) / 2). Replayed with launch_configs/synthetic.yaml and the learned
 path off (it never changed a published K: bench/results/learned.json), so each pair costs ~1.5 min.
 
-    python bench/supersample_probe.py [--seeds 3 4 5 ...] [--factor 2] [--out F]
+With --refine-lens: bench_distortion's refine case instead (the frames through plumb_bob k1 -0.28, k2 0.07, the
+nominal's k1 30 % off, refine_distortion on, the principal point true).
+
+    python bench/supersample_probe.py [--seeds 3 4 5 ...] [--factor 2] [--refine-lens] [--out F]
 """
 from __future__ import annotations
 
@@ -22,16 +25,33 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "bench"))
 from measure import write_results  # noqa: E402
 
+LENS_D = (-0.28, 0.07, 0.0, 0.0, 0.0)     # bench_distortion's D
 
-def supersampled(seed: int, factor: int):
-    """Turns seed `seed` (60 frames) rendered at factor x 640x192 and area-averaged to 640x192, with the 640
-    render's nominal error."""
+
+def _lens():
+    from selfcal_ros.core.cameras.distorted import LensDistortion
+
+    return LensDistortion("plumb_bob", LENS_D)
+
+
+def rendered(seed: int, factor: int, lens: bool):
+    """Turns seed `seed` (60 frames) rendered at factor x 640x192 and area-averaged to 640x192 (factor 1: as
+    rendered), with the 640 render's nominal error; `lens`: bench_distortion's refine case."""
     import cv2
 
     from selfcal_ros.data.synthetic import generate
 
-    ref = generate("turns", 2, seed, 640, 192, nominal_error=0.15)
-    seq = generate("turns", 60, seed, 640 * factor, 192 * factor, nominal_error=0.15)
+    error = 0.0 if lens else 0.15
+    model = _lens() if lens else None
+    kw = {"distortion": model} if lens else {}
+    ref = generate("turns", 2, seed, 640, 192, nominal_error=error, **kw)
+    seq = generate("turns", 60, seed, 640 * factor, 192 * factor, nominal_error=error, **kw)
+    if lens:     # bench_distortion: the focal 15 % long, the principal point true, k1 30 % off
+        ref.K_nominal = ref.K @ np.diag([1.15, 1.15, 1.0])
+        seq.distortion_nominal = model.with_radial(0.7 * LENS_D[0], LENS_D[1])
+    if factor == 1:
+        seq.K_nominal = ref.K_nominal
+        return seq
     K = seq.K.copy()
     K[:2] /= factor
     K[:2, 2] = (seq.K[:2, 2] - (factor - 1) / 2) / factor      # pixel centres: the mean of factor x factor centres
@@ -40,20 +60,22 @@ def supersampled(seed: int, factor: int):
     Kn[1, 1] *= ref.K_nominal[1, 1] / ref.K[1, 1]
     Kn[:2, 2] += ref.K_nominal[:2, 2] - ref.K[:2, 2]
     seq.images = np.stack([cv2.resize(im, (640, 192), interpolation=cv2.INTER_AREA) for im in seq.images])
-    seq.depth = np.stack([cv2.resize(d, (640, 192), interpolation=cv2.INTER_NEAREST) for d in seq.depth])
+    seq.depth = np.stack([cv2.resize(z, (640, 192), interpolation=cv2.INTER_NEAREST) for z in seq.depth])
     seq.K, seq.K_nominal = K, Kn
     return seq
 
 
-def replay_error(seq, bag: Path) -> dict:
+def replay_error(seq, bag: Path, lens: bool) -> dict:
     from selfcal_ros.data.synthetic import write_bag
     from selfcal_ros.params import load_params_yaml
     from selfcal_ros.replay import replay
 
     params = load_params_yaml(REPO / "launch_configs" / "synthetic.yaml")
-    params.update(device="cpu", learn_online=False)
+    params.update(device="cpu", learn_online=False, refine_distortion=lens)
     r = replay(write_bag(seq, bag, overwrite=True), params)
-    return {"fx_pct": round(r["error"]["fx_pct"], 3), "cx_px": round(r["error"]["cx_px"], 2),
+    e = r["error"]
+    return {"fx_pct": round(e["fx_pct"], 3), "cx_px": round(e["cx_px"], 2),
+            **({"k1_abs": round(e["k1_abs"], 4)} if "k1_abs" in e else {}),
             "accepted": sum(g["accepted"] for g in r["gate"])}
 
 
@@ -61,15 +83,14 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[3, 4, 5, 6, 7, 8, 9, 14, 15, 16, 17, 18, 19, 20])
     ap.add_argument("--factor", type=int, default=2)
+    ap.add_argument("--refine-lens", action="store_true", help="bench_distortion's refine case (k1, k2 refined)")
     ap.add_argument("--out", default=None, help="results JSON (default: print only)")
     a = ap.parse_args()
-    from selfcal_ros.data.synthetic import generate
-
     rows = []
     with tempfile.TemporaryDirectory() as td:
         for s in a.seeds:
-            point = replay_error(generate("turns", 60, s, 640, 192, nominal_error=0.15), Path(td) / "point.mcap")
-            area = replay_error(supersampled(s, a.factor), Path(td) / "area.mcap")
+            point = replay_error(rendered(s, 1, a.refine_lens), Path(td) / "point.mcap", a.refine_lens)
+            area = replay_error(rendered(s, a.factor, a.refine_lens), Path(td) / "area.mcap", a.refine_lens)
             rows.append({"seed": s, "point_sampled": point, "area_averaged": area})
             print(json.dumps(rows[-1]), flush=True)
     summary = {}
@@ -79,7 +100,8 @@ def main() -> int:
                          "fx_within_0.5_pct": int((np.abs(fx) <= 0.5).sum()), "seeds": len(fx)}
     print(json.dumps(summary))
     if a.out:
-        write_results(a.out, "bench/supersample_probe.py", factor=a.factor, summary=summary, rows=rows)
+        write_results(a.out, "bench/supersample_probe.py", factor=a.factor, refine_lens=a.refine_lens,
+                      summary=summary, rows=rows)
     return 0
 
 
