@@ -76,6 +76,17 @@ def _replay(bag: Path, params: Path, tmp: Path) -> dict:
             "last_reason": r["gate"][-1]["reason"] if r["gate"] else r.get("reason")}
 
 
+def _flipped_bag(seed: int, bag: Path) -> None:
+    """`selfcal synth --motion turns --frames 60 --nominal-error 0.15 --seed SEED`, but the nominal's focal error
+    of the other sign (the principal point's as it was): is the error the frames' or the start's?"""
+    from selfcal_ros.data.synthetic import generate, write_bag
+
+    seq = generate("turns", 60, seed, 640, 192, nominal_error=0.15)
+    for i in (0, 1):
+        seq.K_nominal[i, i] = seq.K[i, i] * (2.0 - seq.K_nominal[i, i] / seq.K[i, i])
+    write_bag(seq, bag, overwrite=True)
+
+
 def summary_640(rows: list[dict]) -> dict:
     """Issue 15's 640x192 bars over every 640 seed the window estimator ran: how many hold, the median and worst
     |fx|, and the rms of the focal error in the estimator's own (inflated) sigmas (1 when the sigma is honest)."""
@@ -100,6 +111,9 @@ def main() -> int:
                     help="seeds of 1242x375 turns bags (KITTI's size), 15 %% nominal")
     ap.add_argument("--fresh-seeds", type=int, nargs="*", default=[3, 4, 5, 6, 7, 8, 9, 10, 14, 15, 16, 17, 18, 19, 20],
                     help="more 640x192 seeds, window estimator only")
+    ap.add_argument("--flip-focal", action="store_true",
+                    help="640x192 bags with the nominal focal error's sign flipped (the principal point's kept)")
+    ap.add_argument("--no-kitti", action="store_true", help="leave out the shared real KITTI frames")
     ap.add_argument("--estimators", nargs="+", default=["bundle", "window"])
     ap.add_argument("--out", default=str(REPO / "bench" / "results" / "window.json"))
     args = ap.parse_args()
@@ -109,14 +123,18 @@ def main() -> int:
         bags = []
         for s in [*args.seeds, *args.fresh_seeds]:
             bag = tmp / f"turns_s{s}.mcap"
-            _cli("synth", str(bag), "--motion", "turns", "--frames", "60", "--nominal-error", "0.15", "--seed", str(s))
-            bags.append((f"turns seed {s}", bag, "synthetic.yaml", args.estimators if s in args.seeds else ["window"]))
+            if args.flip_focal:
+                _flipped_bag(s, bag)
+            else:
+                _cli("synth", str(bag), "--motion", "turns", "--frames", "60", "--nominal-error", "0.15", "--seed",
+                     str(s))
+            bags.append((f"turns seed {s}" + (", focal error flipped" if args.flip_focal else ""), bag, "synthetic.yaml", args.estimators if s in args.seeds else ["window"]))
         for s in args.big_seeds:
             bag = tmp / f"turns_big_s{s}.mcap"
             _cli("synth", str(bag), "--motion", "turns", "--frames", "60", "--nominal-error", "0.15", "--seed", str(s),
                  "--width", "1242", "--height", "375")
             bags.append((f"turns 1242x375 seed {s}", bag, "synthetic.yaml", args.estimators))
-        if KITTI.is_dir():
+        if KITTI.is_dir() and not args.no_kitti:
             for seed in ("0", "1", "2"):            # the seed picks the signs of the 10 % error
                 bag = tmp / f"kitti78_{seed}.mcap"
                 _cli("kitti2bag", str(KITTI), str(bag), "--nominal-error", "0.1", "--seed", seed)
