@@ -128,7 +128,8 @@ def main() -> int:
             else:
                 _cli("synth", str(bag), "--motion", "turns", "--frames", "60", "--nominal-error", "0.15", "--seed",
                      str(s))
-            bags.append((f"turns seed {s}" + (", focal error flipped" if args.flip_focal else ""), bag, "synthetic.yaml", args.estimators if s in args.seeds else ["window"]))
+            name = f"turns seed {s}" + (", focal error flipped" if args.flip_focal else "")
+            bags.append((name, bag, "synthetic.yaml", args.estimators if s in args.seeds else ["window"]))
         for s in args.big_seeds:
             bag = tmp / f"turns_big_s{s}.mcap"
             _cli("synth", str(bag), "--motion", "turns", "--frames", "60", "--nominal-error", "0.15", "--seed", str(s),
