@@ -106,7 +106,7 @@ def summary_640(rows: list[dict]) -> dict:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 11, 12, 13])
+    ap.add_argument("--seeds", type=int, nargs="*", default=[0, 1, 2, 11, 12, 13])
     ap.add_argument("--big-seeds", type=int, nargs="*", default=[21, 22],
                     help="seeds of 1242x375 turns bags (KITTI's size), 15 %% nominal")
     ap.add_argument("--fresh-seeds", type=int, nargs="*", default=[3, 4, 5, 6, 7, 8, 9, 10, 14, 15, 16, 17, 18, 19, 20],
