@@ -41,28 +41,29 @@ def rendered(seed: int, factor: int, lens: bool):
 
     from selfcal_ros.data.synthetic import generate
 
-    error = 0.0 if lens else 0.15
     model = _lens() if lens else None
-    kw = {"distortion": model} if lens else {}
-    ref = generate("turns", 2, seed, 640, 192, nominal_error=error, **kw)
-    seq = generate("turns", 60, seed, 640 * factor, 192 * factor, nominal_error=error, **kw)
+    # perturb_K's focal error is a ratio and its principal-point error a share of cx, cy: the factor x render's
+    # nominal, scaled down like its K, is the 640 render's
+    seq = generate("turns", 60, seed, 640 * factor, 192 * factor, nominal_error=0.0 if lens else 0.15,
+                   **({"distortion": model} if lens else {}))
     if lens:     # bench_distortion: the focal 15 % long, the principal point true, k1 30 % off
-        ref.K_nominal = ref.K @ np.diag([1.15, 1.15, 1.0])
+        seq.K_nominal = seq.K @ np.diag([1.15, 1.15, 1.0])
         seq.distortion_nominal = model.with_radial(0.7 * LENS_D[0], LENS_D[1])
     if factor == 1:
-        seq.K_nominal = ref.K_nominal
         return seq
-    K = seq.K.copy()
-    K[:2] /= factor
-    K[:2, 2] = (seq.K[:2, 2] - (factor - 1) / 2) / factor      # pixel centres: the mean of factor x factor centres
-    Kn = K.copy()
-    Kn[0, 0] *= ref.K_nominal[0, 0] / ref.K[0, 0]
-    Kn[1, 1] *= ref.K_nominal[1, 1] / ref.K[1, 1]
-    Kn[:2, 2] += ref.K_nominal[:2, 2] - ref.K[:2, 2]
     seq.images = np.stack([cv2.resize(im, (640, 192), interpolation=cv2.INTER_AREA) for im in seq.images])
     seq.depth = np.stack([cv2.resize(z, (640, 192), interpolation=cv2.INTER_NEAREST) for z in seq.depth])
-    seq.K, seq.K_nominal = K, Kn
+    seq.K, seq.K_nominal = _downscaled(seq.K, factor), _downscaled(seq.K_nominal, factor)
     return seq
+
+
+def _downscaled(K: np.ndarray, factor: int) -> np.ndarray:
+    """K (3, 3) of an image area-averaged by `factor`: focals / factor, and the principal point about the new pixel
+    centres (each the mean of factor x factor old ones)."""
+    out = K.copy()
+    out[:2] /= factor
+    out[:2, 2] = (K[:2, 2] - (factor - 1) / 2) / factor
+    return out
 
 
 def replay_error(seq, bag: Path, lens: bool) -> dict:
