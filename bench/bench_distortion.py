@@ -10,6 +10,8 @@ bench/results/distortion.json with the commit, command, date, machine and load.
 
     python bench/bench_distortion.py [--no-colmap] [--out FILE]
     python bench/bench_distortion.py --refine-seeds 5 6 7 8 9 --out FILE   # only the refine runs, other 640 seeds
+    python bench/bench_distortion.py --refine-seeds 23 24 --refine-size 1242 375 --out FILE    # ... other sizes
+    python bench/bench_distortion.py --refine-seeds 0 1 --hold-k2 --out FILE   # probe: k1 alone (bench/hold_k2.py)
 """
 from __future__ import annotations
 
@@ -36,6 +38,7 @@ K3_CASES = ((5, 640, 192), (22, 1242, 375))
 FULL = {0, 21}               # seeds that also get the D-ignored run and COLMAP
 D = (-0.28, 0.07, 0.0, 0.0, 0.0)
 K1_SCALE = 0.7               # refine: the nominal's k1 30 % off
+HOLD_K2 = REPO / "bench" / "hold_k2.py"
 
 
 def main() -> int:
@@ -43,8 +46,14 @@ def main() -> int:
     ap.add_argument("--no-colmap", action="store_true")
     ap.add_argument("--refine-seeds", type=int, nargs="*", default=None,
                     help="only the refine runs, on these 640x192 seeds (no D-held, D-ignored, COLMAP or k3 cases)")
+    ap.add_argument("--refine-size", type=int, nargs=2, default=(640, 192), metavar=("W", "H"),
+                    help="with --refine-seeds: the image size (default 640 192)")
+    ap.add_argument("--hold-k2", action="store_true",
+                    help="with --refine-seeds: replay through bench/hold_k2.py (k2 held at the nominal, k1 refined)")
     ap.add_argument("--out", default=str(REPO / "bench" / "results" / "distortion.json"))
     args = ap.parse_args()
+    if args.hold_k2 and args.refine_seeds is None:
+        ap.error("--hold-k2 needs --refine-seeds")
     from selfcal_ros.core.cameras.distorted import LensDistortion
     from selfcal_ros.data.synthetic import generate, write_bag
 
@@ -58,7 +67,7 @@ def main() -> int:
         doc["recalibrator"]["ros__parameters"]["refine_distortion"] = True
         refine_params = tmp / "refine.yaml"
         refine_params.write_text(yaml.safe_dump(doc))
-        cases = CASES if args.refine_seeds is None else tuple((s, 640, 192) for s in args.refine_seeds)
+        cases = CASES if args.refine_seeds is None else tuple((s, *args.refine_size) for s in args.refine_seeds)
         for seed, w, h in cases:
             seq = generate("turns", 60, seed, w, h, distortion=lens)
             K = seq.K
@@ -71,12 +80,13 @@ def main() -> int:
                     ("selfcal_refine", lens, lens.with_radial(K1_SCALE * D[0], D[1]), str(refine_params))]
             if args.refine_seeds is not None:
                 runs = runs[1:]
+                row["k2_held"] = args.hold_k2
             elif seed in FULL:
                 runs.append(("selfcal_d_ignored", None, None, "synthetic.yaml"))
             for name, d, nominal_d, params in runs:
                 seq.distortion, seq.distortion_nominal = d, nominal_d    # what the bag's camera_infos say
                 r, wall = _replay(write_bag(seq, tmp / f"{name}_{seed}.mcap", overwrite=True),
-                                  tmp / f"{name}_{seed}.json", params)
+                                  tmp / f"{name}_{seed}.json", params, HOLD_K2 if args.hold_k2 else None)
                 row[name] = {"error": r["error"], "accepted": sum(g["accepted"] for g in r["gate"]),
                              "wall_s": round(wall, 1), "reason": r["reason"][:120], "published_d": r["distortion"],
                              "sigma_fx_pct": last_sigma_fx_pct(r)}

@@ -39,12 +39,14 @@ def _bag(seq, K_nominal: np.ndarray, path: Path) -> Path:
     return write_bag(seq, path, overwrite=True)
 
 
-def _replay(bag: Path, report: Path, params: str | None = "synthetic.yaml") -> tuple[dict, float]:
+def _replay(bag: Path, report: Path, params: str | None = "synthetic.yaml",
+            wrapper: Path | None = None) -> tuple[dict, float]:
     """`selfcal replay` of `bag` with launch_configs/`params` (None: the default parameters) -> (its report, wall
-    seconds)."""
+    seconds). wrapper: a bench script that stands in for `selfcal` (bench/hold_k2.py)."""
     t0 = time.perf_counter()
     given = [] if params is None else ["--params", str(REPO / "launch_configs" / params)]
-    out = subprocess.run([str(BIN / "selfcal"), "replay", str(bag), "--report", str(report), "-q", "--device", "cpu",
+    selfcal = [str(BIN / "selfcal")] if wrapper is None else [sys.executable, str(wrapper)]
+    out = subprocess.run([*selfcal, "replay", str(bag), "--report", str(report), "-q", "--device", "cpu",
                           *given], capture_output=True, text=True)
     if out.returncode != 0:
         raise RuntimeError(out.stderr[-2000:])
