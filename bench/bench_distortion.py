@@ -50,6 +50,8 @@ def main() -> int:
                     help="with --refine-seeds: the image size (default 640 192)")
     ap.add_argument("--hold-k2", action="store_true",
                     help="with --refine-seeds: replay through bench/hold_k2.py (k2 held at the nominal, k1 refined)")
+    ap.add_argument("--k2-scale", type=float, default=1.0,
+                    help="with --refine-seeds: the nominal's k2 as this multiple of the true one (default 1)")
     ap.add_argument("--out", default=str(REPO / "bench" / "results" / "distortion.json"))
     args = ap.parse_args()
     if args.hold_k2 and args.refine_seeds is None:
@@ -77,10 +79,11 @@ def main() -> int:
             seq.K_nominal[1, 1] *= 1.15
             row: dict = {"seed": seed, "size": [w, h], "d": list(D)}
             runs = [("selfcal_d_held", lens, None, "synthetic.yaml"),
-                    ("selfcal_refine", lens, lens.with_radial(K1_SCALE * D[0], D[1]), str(refine_params))]
+                    ("selfcal_refine", lens, lens.with_radial(K1_SCALE * D[0], args.k2_scale * D[1]),
+                     str(refine_params))]
             if args.refine_seeds is not None:
                 runs = runs[1:]
-                row["k2_held"] = args.hold_k2
+                row["k2_held"], row["nominal_k2"] = args.hold_k2, args.k2_scale * D[1]
             elif seed in FULL:
                 runs.append(("selfcal_d_ignored", None, None, "synthetic.yaml"))
             for name, d, nominal_d, params in runs:
