@@ -4,6 +4,7 @@ stream time, the disagreement rule's holds, and what the learned steps cost, on 
 its pose net's yaw sign flipped (the disagreement rule must hold). Two replays at a time (the 2 cores).
 
     python bench/bench_learned.py [--seeds 0 1 2 3 4] [--out bench/results/learned.json]
+    python bench/bench_learned.py --seeds 5 6 --on-only --set corner_weight=1.0 --out FILE   # a screen
 
 Writes the commit, command, date, machine and load, and per run: the final error, the learned and the geometric
 focal error per round (t, %), the rounds held for a disagreement, accepts, network steps and wall time.
@@ -77,13 +78,30 @@ def _case(spec: tuple) -> dict:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                    help="a node parameter for every run (YAML value), e.g. corner_weight=1.0")
+    ap.add_argument("--on-only", action="store_true",
+                    help="only the learned-path-on runs (the published K does not depend on it): no summary ratios")
     ap.add_argument("--out", default=str(REPO / "bench" / "results" / "learned.json"))
     a = ap.parse_args()
-    specs = [(f"{'on' if on else 'off'} seed {s}", s, {"learn_online": on}, False) for s in a.seeds
-             for on in (True, False)]
-    specs.append(("flipped yaw seed 0", 0, {}, True))
+    try:
+        extra = {k: yaml.safe_load(v) for k, v in (item.split("=", 1) for item in a.set)}
+    except ValueError:
+        ap.error("--set takes NAME=VALUE")
+    specs = [(f"{'on' if on else 'off'} seed {s}", s, {**extra, "learn_online": on}, False) for s in a.seeds
+             for on in ((True,) if a.on_only else (True, False))]
+    if not a.on_only:
+        specs.append(("flipped yaw seed 0", 0, extra, True))
     rows = run_pool(_case, specs, hide=("series",))
     on = [r for r in rows if r["params"].get("learn_online") and not r["flipped_yaw"]]
+    if a.on_only:
+        summary = {"median_abs_learned_fx_pct": statistics.median(abs(r["learned_fx_pct"]) for r in on),
+                   "max_abs_learned_fx_pct": max(abs(r["learned_fx_pct"]) for r in on),
+                   "median_abs_learned_minus_geometric_pct": statistics.median(
+                       abs(r["learned_fx_pct"] - r["geometric_fx_pct"]) for r in on), "set": extra}
+        print(json.dumps(summary))
+        write_results(a.out, "bench/bench_learned.py", summary=summary, rows=rows)
+        return 0
     off = {r["seed"]: r for r in rows if r["params"].get("learn_online") is False}
     summary = {
         "median_abs_learned_fx_pct": statistics.median(abs(r["learned_fx_pct"]) for r in on),
