@@ -37,15 +37,18 @@ def _case(spec: tuple[int, bool]) -> dict:
     def with_depth(*a, **k):
         cal = make(*a, **k)
         add, count = cal.add_frame, iter(range(len(seq.depth)))
-        cal.add_frame = lambda stamp, image, **kw: add(stamp, image, depth=seq.depth[next(count)], **kw)
+        cal.add_frame = lambda stamp, image, **kw: add(stamp, image, **{**kw, "depth": seq.depth[next(count)]})
         return cal
 
-    if true_depth:
+    if true_depth:            # this worker process runs other cases after this one: put it back after
         loading.calibrator_from_params = with_depth
-    with tempfile.TemporaryDirectory() as td:
-        bag = write_bag(seq, Path(td) / "b.mcap")
-        doc = yaml.safe_load((REPO / "launch_configs" / "synthetic.yaml").read_text())["recalibrator"]
-        r = replay(bag, {**defaults(), **doc["ros__parameters"], "device": "cpu"})
+    try:
+        with tempfile.TemporaryDirectory() as td:
+            bag = write_bag(seq, Path(td) / "b.mcap")
+            doc = yaml.safe_load((REPO / "launch_configs" / "synthetic.yaml").read_text())["recalibrator"]
+            r = replay(bag, {**defaults(), **doc["ros__parameters"], "device": "cpu"})
+    finally:
+        loading.calibrator_from_params = make
     fx = r["truth"]["fx"]
     learned = [g["learned"]["fx"] for g in r["gate"] if g["learned"] is not None]
     return {"seed": seed, "true_depth": true_depth, "error": {k: round(r["error"][k], 3) for k in ("fx_pct", "cx_px")},
