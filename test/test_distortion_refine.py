@@ -112,6 +112,38 @@ def test_replay_refines_a_30_percent_wrong_k1_and_publishes_it_as_D(tmp_path):
     assert r["distortion"]["d"][2:] == [0.0, 0.0, 0.0]
 
 
+def test_replay_at_kitti_size_brings_a_30_percent_wrong_k1_and_a_15_percent_wrong_focal_within_issue_17s_bar(
+        tmp_path):
+    """Issue 17's refine bar where the data can meet it: raw frames through k1 -0.28, k2 0.07 (turns, seed 21, 60
+    frames, 1242x375), the nominal's focal 15 % long and its k1 -0.196, the principal point true. k1 within 0.02
+    and fx within 1 %. Measured: fx -0.08 %, k1 +0.0007 (bench/results/distortion.json, the same case through
+    bench_distortion.py); six fresh seeds (23-28, bench/results/history/s36_refine_1242.json) fx -0.30..+0.43 %,
+    k1 within 0.0017. At 640x192 the focal's 1-sigma with k1 free is ~0.5-1.2 %, so there the 1 % bar is about one
+    sigma (7 of 10 seeds; the 640 case above asserts 1.5 %)."""
+    import yaml
+
+    from selfcal_ros.data.synthetic import write_bag
+    from test_window import _never_worse, _params, _replay
+
+    seq = generate("turns", 60, 21, 1242, 375, distortion=LENS)
+    seq.K_nominal = seq.K.copy()
+    seq.K_nominal[0, 0] *= 1.15
+    seq.K_nominal[1, 1] *= 1.15
+    seq.distortion_nominal = LENS.with_radial(0.7 * -0.28, 0.07)
+    bag = write_bag(seq, tmp_path / "k.mcap")
+    params = _params(tmp_path)
+    doc = yaml.safe_load(params.read_text())
+    doc["recalibrator"]["ros__parameters"]["refine_distortion"] = True
+    params.write_text(yaml.safe_dump(doc))
+    r = _replay(bag, tmp_path, params)
+    e = r["error"]
+    assert r["initial_error"]["fx_pct"] == pytest.approx(15.0) and r["initial_error"]["k1_abs"] == pytest.approx(0.084)
+    assert abs(e["k1_abs"]) < 0.02 and abs(e["fx_pct"]) < 1.0 and abs(e["fy_pct"]) < 1.0, e
+    assert abs(e["cx_px"]) < 2.0 and abs(e["cy_px"]) < 2.0, e
+    _never_worse(r)
+    assert r["distortion"]["d"][:2] == pytest.approx([r["final"]["k1"], r["final"]["k2"]])
+
+
 def test_the_node_diagnostics_carry_the_refined_lens_stability_in_rim_pixels(ros_ctx, tiny_model, tmp_path):
     """A refine_distortion node's /diagnostics values: the candidate lens' shift against the published one, the
     lens' spread over the stable rounds and its 1-sigma, each in px at the image rim, from the last round (turns
