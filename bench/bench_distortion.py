@@ -12,6 +12,7 @@ bench/results/distortion.json with the commit, command, date, machine and load.
     python bench/bench_distortion.py --refine-seeds 5 6 7 8 9 --out FILE   # only the refine runs, other 640 seeds
     python bench/bench_distortion.py --refine-seeds 23 24 --refine-size 1242 375 --out FILE    # ... other sizes
     python bench/bench_distortion.py --refine-seeds 0 1 --hold-k2 --out FILE   # probe: k1 alone (bench/hold_k2.py)
+    python bench/bench_distortion.py --refine-seeds 5 6 --held --out FILE      # the D-held runs on those seeds
 """
 from __future__ import annotations
 
@@ -50,6 +51,8 @@ def main() -> int:
                     help="with --refine-seeds: the image size (default 640 192)")
     ap.add_argument("--hold-k2", action="store_true",
                     help="with --refine-seeds: replay through bench/hold_k2.py (k2 held at the nominal, k1 refined)")
+    ap.add_argument("--held", action="store_true",
+                    help="with --refine-seeds: the D-held runs on those seeds instead of the refine runs")
     ap.add_argument("--k2-scale", type=float, default=1.0,
                     help="with --refine-seeds: the nominal's k2 as this multiple of the true one (default 1)")
     ap.add_argument("--out", default=str(REPO / "bench" / "results" / "distortion.json"))
@@ -82,7 +85,7 @@ def main() -> int:
                     ("selfcal_refine", lens, lens.with_radial(K1_SCALE * D[0], args.k2_scale * D[1]),
                      str(refine_params))]
             if args.refine_seeds is not None:
-                runs = runs[1:]
+                runs = runs[:1] if args.held else runs[1:]
                 row["k2_held"], row["nominal_k2"] = args.hold_k2, args.k2_scale * D[1]
             elif seed in FULL:
                 runs.append(("selfcal_d_ignored", None, None, "synthetic.yaml"))
