@@ -90,7 +90,8 @@ def test_replay_refines_a_30_percent_wrong_k1_and_publishes_it_as_D(tmp_path):
     inflated 1-sigma of ~1.2 %: the focal and the radial terms move together), cx and cy kept. Issue 17's bar is
     fx <= 1 %: not met on this case since 737fb0a (the LK window scaled to the image; fx was kept at 0 before, and
     the window estimate alone improved, +1.62 -> +0.55 %, bench/NOTES.md session 15). With the focal 15 % off as
-    well, bench/results/distortion.json: k1 within 0.005, fx 0.9-3.3 %. The report's D is the refined one."""
+    well, bench/results/distortion.json: k1 within 0.0053, fx -0.08..+1.46 % (at 640x192 within 1 % on 7 of 10
+    seeds; at 1242x375 the next test asserts the bar). The report's D is the refined one."""
     import yaml
 
     from selfcal_ros.data.synthetic import write_bag
