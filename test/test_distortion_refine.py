@@ -84,6 +84,23 @@ def test_exact_tracks_bring_a_30_percent_wrong_k1_and_a_15_percent_wrong_focal_b
     assert r.lens_cov.shape == (2, 2) and 0 < r.lens_cov[0, 0] < 1e-4
 
 
+def _refine_replay(seq, tmp_path) -> dict:
+    """`selfcal replay` report of `seq` (rendered through LENS) with its nominal k1 30 % off (-0.196) and
+    refine_distortion on (test_window's window-estimator parameters, the learned path off)."""
+    import yaml
+
+    from selfcal_ros.data.synthetic import write_bag
+    from test_window import _params, _replay
+
+    seq.distortion_nominal = LENS.with_radial(0.7 * -0.28, 0.07)
+    bag = write_bag(seq, tmp_path / "r.mcap")
+    params = _params(tmp_path)
+    doc = yaml.safe_load(params.read_text())
+    doc["recalibrator"]["ros__parameters"]["refine_distortion"] = True
+    params.write_text(yaml.safe_dump(doc))
+    return _replay(bag, tmp_path, params)
+
+
 def test_replay_refines_a_30_percent_wrong_k1_and_publishes_it_as_D(tmp_path):
     """Raw frames through k1 -0.28, k2 0.07 (turns, seed 0, 60 frames, 640x192); the nominal K true, its k1 -0.196.
     Measured: k1 +0.0004, k2 -0.0004 from the truth; fx +1.07 % (accepted with k1 at round 10, within its
@@ -92,19 +109,7 @@ def test_replay_refines_a_30_percent_wrong_k1_and_publishes_it_as_D(tmp_path):
     the window estimate alone improved, +1.62 -> +0.55 %, bench/NOTES.md session 15). With the focal 15 % off as
     well, bench/results/distortion.json: k1 within 0.0053, fx -0.08..+1.46 % (at 640x192 within 1 % on 7 of 10
     seeds; at 1242x375 the next test asserts the bar). The report's D is the refined one."""
-    import yaml
-
-    from selfcal_ros.data.synthetic import write_bag
-    from test_window import _params, _replay
-
-    seq = generate("turns", 60, 0, 640, 192, distortion=LENS)
-    seq.distortion_nominal = LENS.with_radial(0.7 * -0.28, 0.07)
-    bag = write_bag(seq, tmp_path / "r.mcap")
-    params = _params(tmp_path)
-    doc = yaml.safe_load(params.read_text())
-    doc["recalibrator"]["ros__parameters"]["refine_distortion"] = True
-    params.write_text(yaml.safe_dump(doc))
-    r = _replay(bag, tmp_path, params)
+    r = _refine_replay(generate("turns", 60, 0, 640, 192, distortion=LENS), tmp_path)
     e = r["error"]
     assert abs(e["k1_abs"]) < 0.02 and r["initial_error"]["k1_abs"] == pytest.approx(0.084), e
     assert abs(e["fx_pct"]) < 1.5 and abs(e["fy_pct"]) < 1.5, e
@@ -119,24 +124,15 @@ def test_replay_at_kitti_size_brings_a_30_percent_wrong_k1_and_a_15_percent_wron
     frames, 1242x375), the nominal's focal 15 % long and its k1 -0.196, the principal point true. k1 within 0.02
     and fx within 1 %. Measured: fx -0.08 %, k1 +0.0007 (bench/results/distortion.json, the same case through
     bench_distortion.py); six fresh seeds (23-28, bench/results/history/s36_refine_1242.json) fx -0.30..+0.43 %,
-    k1 within 0.0017. At 640x192 the focal's 1-sigma with k1 free is ~0.5-1.2 %, so there the 1 % bar is about one
-    sigma (7 of 10 seeds; the 640 case above asserts 1.5 %)."""
-    import yaml
-
-    from selfcal_ros.data.synthetic import write_bag
-    from test_window import _never_worse, _params, _replay
+    k1 within 0.0017. At 640x192 the focal's 1-sigma with k1 free is ~0.5-1.2 %, so there the 1 % bar is one to two
+    sigmas (7 of 10 seeds; the 640 case above asserts 1.5 %)."""
+    from test_window import _never_worse
 
     seq = generate("turns", 60, 21, 1242, 375, distortion=LENS)
     seq.K_nominal = seq.K.copy()
     seq.K_nominal[0, 0] *= 1.15
     seq.K_nominal[1, 1] *= 1.15
-    seq.distortion_nominal = LENS.with_radial(0.7 * -0.28, 0.07)
-    bag = write_bag(seq, tmp_path / "k.mcap")
-    params = _params(tmp_path)
-    doc = yaml.safe_load(params.read_text())
-    doc["recalibrator"]["ros__parameters"]["refine_distortion"] = True
-    params.write_text(yaml.safe_dump(doc))
-    r = _replay(bag, tmp_path, params)
+    r = _refine_replay(seq, tmp_path)
     e = r["error"]
     assert r["initial_error"]["fx_pct"] == pytest.approx(15.0) and r["initial_error"]["k1_abs"] == pytest.approx(0.084)
     assert abs(e["k1_abs"]) < 0.02 and abs(e["fx_pct"]) < 1.0 and abs(e["fy_pct"]) < 1.0, e
