@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 import cv2
+import numpy as np
 import torch
 
 from selfcal_ros.core.calib.tracks import TrackerConfig, WindowTracker
@@ -27,6 +28,19 @@ from selfcal_ros.core.keyframes import Keyframe
 from selfcal_ros.data.synthetic import generate
 
 KITTI = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti_raw_2011_09_26_sfnd78"
+
+
+def _mask_black(px: int) -> None:
+    """WindowTracker.add with a mask of the non-black pixels, eroded by `px`, when it is given none."""
+    add = WindowTracker.add
+    kernel = np.ones((2 * px + 1, 2 * px + 1), np.uint8)
+
+    def masked(self, kf, stamp, grey, mask=None):
+        if mask is None:
+            mask = cv2.erode((grey > 0).astype(np.uint8), kernel)
+        return add(self, kf, stamp, grey, mask)
+
+    WindowTracker.add = masked
 
 
 def main() -> int:
@@ -65,6 +79,9 @@ def main() -> int:
     ap.add_argument("--rotate", type=float, default=None, metavar="YAW",
                     help="synthetic frames through the same +-YAW deg turn as --kitti-rotated")
     ap.add_argument("--no-crop", action="store_true", help="with --kitti-rotated: keep the black border")
+    ap.add_argument("--black-mask", type=int, default=None, metavar="PX",
+                    help="probe: new corners only where the frame is not black, PX px inside (WindowTracker.add "
+                         "given that mask; the package passes none for a pinhole)")
     ap.add_argument("--lens", default=None, metavar="K1,K2[,P1,P2,K3]",
                     help="synthetic frames through a plumb_bob lens")
     ap.add_argument("--fx-ratio", type=float, default=None, metavar="R",
@@ -81,6 +98,8 @@ def main() -> int:
     ap.add_argument("--hold-k", action="store_true",
                     help="hold K at the start (nothing free): does the trajectory itself hold together?")
     a = ap.parse_args()
+    if a.black_mask is not None:
+        _mask_black(a.black_mask)
     if a.aligned_mips:
         from track_truth import aligned_mips
 
