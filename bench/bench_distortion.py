@@ -46,7 +46,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--no-colmap", action="store_true")
     ap.add_argument("--refine-seeds", type=int, nargs="*", default=None,
-                    help="only the refine runs, on these 640x192 seeds (no D-held, D-ignored, COLMAP or k3 cases)")
+                    help="only the refine runs, on these seeds at 640x192 or --refine-size (no D-held, D-ignored, "
+                         "COLMAP or k3 cases)")
     ap.add_argument("--refine-size", type=int, nargs=2, default=(640, 192), metavar=("W", "H"),
                     help="with --refine-seeds: the image size (default 640 192)")
     ap.add_argument("--hold-k2", action="store_true",
@@ -86,7 +87,8 @@ def main() -> int:
                      str(refine_params))]
             if args.refine_seeds is not None:
                 runs = runs[:1] if args.held else runs[1:]
-                row["k2_held"], row["nominal_k2"] = args.hold_k2, args.k2_scale * D[1]
+                if not args.held:
+                    row["k2_held"], row["nominal_k2"] = args.hold_k2, args.k2_scale * D[1]
             elif seed in FULL:
                 runs.append(("selfcal_d_ignored", None, None, "synthetic.yaml"))
             for name, d, nominal_d, params in runs:

@@ -94,23 +94,20 @@ def main() -> int:
         specs.append(("flipped yaw seed 0", 0, extra, True))
     rows = run_pool(_case, specs, hide=("series",))
     on = [r for r in rows if r["params"].get("learn_online") and not r["flipped_yaw"]]
-    if a.on_only:
-        summary = {"median_abs_learned_fx_pct": statistics.median(abs(r["learned_fx_pct"]) for r in on),
-                   "max_abs_learned_fx_pct": max(abs(r["learned_fx_pct"]) for r in on),
-                   "median_abs_learned_minus_geometric_pct": statistics.median(
-                       abs(r["learned_fx_pct"] - r["geometric_fx_pct"]) for r in on), "set": extra}
-        print(json.dumps(summary))
-        write_results(a.out, "bench/bench_learned.py", summary=summary, rows=rows)
-        return 0
-    off = {r["seed"]: r for r in rows if r["params"].get("learn_online") is False}
     summary = {
         "median_abs_learned_fx_pct": statistics.median(abs(r["learned_fx_pct"]) for r in on),
         "max_abs_learned_fx_pct": max(abs(r["learned_fx_pct"]) for r in on),
         "median_abs_learned_minus_geometric_pct": statistics.median(
-            abs(r["learned_fx_pct"] - r["geometric_fx_pct"]) for r in on),
-        "median_wall_ratio_on_off": statistics.median(r["wall_s"] / off[r["seed"]]["wall_s"] for r in on),
-        "disagreement_holds_without_a_fault": sum(r["disagreement_holds"] for r in on),
-        "final_fx_pct_on_off": {r["seed"]: [r["error"]["fx_pct"], off[r["seed"]]["error"]["fx_pct"]] for r in on}}
+            abs(r["learned_fx_pct"] - r["geometric_fx_pct"]) for r in on)}
+    if a.on_only:
+        summary["set"] = extra
+    else:
+        off = {r["seed"]: r for r in rows if r["params"].get("learn_online") is False}
+        summary.update({
+            "median_wall_ratio_on_off": statistics.median(r["wall_s"] / off[r["seed"]]["wall_s"] for r in on),
+            "disagreement_holds_without_a_fault": sum(r["disagreement_holds"] for r in on),
+            "final_fx_pct_on_off": {r["seed"]: [r["error"]["fx_pct"], off[r["seed"]]["error"]["fx_pct"]]
+                                    for r in on}})
     print(json.dumps(summary))
     write_results(a.out, "bench/bench_learned.py", summary=summary, rows=rows)
     return 0
