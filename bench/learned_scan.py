@@ -12,21 +12,20 @@ from __future__ import annotations
 
 import argparse
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "bench"))
-from measure import run_pool, write_results  # noqa: E402
+from measure import replay_synthetic, run_pool, write_results  # noqa: E402
 
 SCALES = (0.94, 0.96, 0.98, 0.99, 1.0, 1.01, 1.02, 1.04, 1.06)
 
 
 def _minimum(scales: list[float], losses: list[float]) -> float:
-    """The focal scale at the minimum of a parabola through the three lowest points' neighbourhood (% off)."""
+    """The focal at the minimum of the parabola through the lowest point and its two neighbours, % off the truth
+    (NaN when that parabola opens downward)."""
     i = int(np.clip(np.argmin(losses), 1, len(losses) - 2))
     a, b, _ = np.polyfit(scales[i - 1:i + 2], losses[i - 1:i + 2], 2)
     return round(100 * ((-b / (2 * a)) - 1), 3) if a > 0 else float("nan")
@@ -35,24 +34,13 @@ def _minimum(scales: list[float], losses: list[float]) -> float:
 def _case(seed: int) -> dict:
     import torch
 
-    import selfcal_ros.loading as loading
     from selfcal_ros.core.cameras.pinhole import PinholeCamera
-    from selfcal_ros.data.synthetic import generate, write_bag
-    from selfcal_ros.params import defaults
-    from selfcal_ros.replay import replay
+    from selfcal_ros.data.synthetic import generate
 
     torch.set_num_threads(1)
     made = []
-    make = loading.calibrator_from_params       # kept, and put back: this worker runs other seeds after
-    loading.calibrator_from_params = lambda *a, **k: made.append(make(*a, **k)) or made[-1]
     seq = generate("turns", 60, seed, 640, 192, nominal_error=0.15)
-    try:
-        with tempfile.TemporaryDirectory() as td:
-            doc = yaml.safe_load((REPO / "launch_configs" / "synthetic.yaml").read_text())["recalibrator"]
-            r = replay(write_bag(seq, Path(td) / "b.mcap"),
-                       {**defaults(), **doc["ros__parameters"], "device": "cpu"})
-    finally:
-        loading.calibrator_from_params = make
+    r = replay_synthetic(seq, lambda cal: made.append(cal) or cal)
     cal = made[-1]
     learning, nets = cal.learning, cal.nets
     train = cal.buffer.train()

@@ -10,14 +10,12 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import tempfile
 from pathlib import Path
 
-import yaml
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "bench"))
-from measure import run_pool, write_results  # noqa: E402
+from measure import replay_synthetic, run_pool, write_results  # noqa: E402
 
 
 def _case(spec: tuple[int, bool]) -> dict:
@@ -25,30 +23,17 @@ def _case(spec: tuple[int, bool]) -> dict:
     seed, true_depth = spec
     import torch
 
-    import selfcal_ros.loading as loading
-    from selfcal_ros.data.synthetic import generate, write_bag
-    from selfcal_ros.params import defaults
-    from selfcal_ros.replay import replay
+    from selfcal_ros.data.synthetic import generate
 
     torch.set_num_threads(1)
     seq = generate("turns", 60, seed, 640, 192, nominal_error=0.15)
-    make = loading.calibrator_from_params
 
-    def with_depth(*a, **k):
-        cal = make(*a, **k)
+    def with_depth(cal):
         add, count = cal.add_frame, iter(range(len(seq.depth)))
         cal.add_frame = lambda stamp, image, **kw: add(stamp, image, **{**kw, "depth": seq.depth[next(count)]})
         return cal
 
-    if true_depth:            # this worker process runs other cases after this one: put it back after
-        loading.calibrator_from_params = with_depth
-    try:
-        with tempfile.TemporaryDirectory() as td:
-            bag = write_bag(seq, Path(td) / "b.mcap")
-            doc = yaml.safe_load((REPO / "launch_configs" / "synthetic.yaml").read_text())["recalibrator"]
-            r = replay(bag, {**defaults(), **doc["ros__parameters"], "device": "cpu"})
-    finally:
-        loading.calibrator_from_params = make
+    r = replay_synthetic(seq, with_depth if true_depth else None)
     fx = r["truth"]["fx"]
     learned = [g["learned"]["fx"] for g in r["gate"] if g["learned"] is not None]
     return {"seed": seed, "true_depth": true_depth, "error": {k: round(r["error"][k], 3) for k in ("fx_pct", "cx_px")},
