@@ -133,9 +133,9 @@ def last_sigma_fx_pct(report: dict) -> float | None:
     return 100 * px / last["candidate"]["fx"] if px else None
 
 
-def replay_synthetic(seq, hook=None) -> dict:
-    """`selfcal_ros.replay.replay` of a synthetic sequence with launch_configs/synthetic.yaml on the CPU -> its
-    report. hook(calibrator) -> calibrator, when given, sees (and may wrap) the calibrator the replay makes: the
+def replay_synthetic(seq, hook=None, **over) -> dict:
+    """`selfcal_ros.replay.replay` of a synthetic sequence with launch_configs/synthetic.yaml on the CPU (and the
+    parameters `over`) -> its report. hook(calibrator) -> calibrator, when given, sees (and may wrap) the calibrator the replay makes: the
     factory is patched for this replay only (a pool worker runs other cases after it)."""
     import tempfile
 
@@ -145,7 +145,7 @@ def replay_synthetic(seq, hook=None) -> dict:
     from selfcal_ros.replay import replay
 
     repo = Path(__file__).resolve().parents[1]
-    params = {**load_params_yaml(str(repo / "launch_configs" / "synthetic.yaml")), "device": "cpu"}
+    params = {**load_params_yaml(str(repo / "launch_configs" / "synthetic.yaml")), "device": "cpu", **over}
     make = loading.calibrator_from_params
     if hook is not None:
         loading.calibrator_from_params = lambda *a, **k: hook(make(*a, **k))

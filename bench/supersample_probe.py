@@ -16,14 +16,13 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "bench"))
-from measure import write_results  # noqa: E402
+from measure import replay_synthetic, write_results  # noqa: E402
 
 LENS_D = (-0.28, 0.07, 0.0, 0.0, 0.0)     # bench_distortion's D
 
@@ -66,14 +65,8 @@ def _downscaled(K: np.ndarray, factor: int) -> np.ndarray:
     return out
 
 
-def replay_error(seq, bag: Path, lens: bool) -> dict:
-    from selfcal_ros.data.synthetic import write_bag
-    from selfcal_ros.params import load_params_yaml
-    from selfcal_ros.replay import replay
-
-    params = load_params_yaml(REPO / "launch_configs" / "synthetic.yaml")
-    params.update(device="cpu", learn_online=False, refine_distortion=lens)
-    r = replay(write_bag(seq, bag, overwrite=True), params)
+def replay_error(seq, lens: bool) -> dict:
+    r = replay_synthetic(seq, learn_online=False, refine_distortion=lens)
     e = r["error"]
     return {"fx_pct": round(e["fx_pct"], 3), "cx_px": round(e["cx_px"], 2),
             **({"k1_abs": round(e["k1_abs"], 4)} if "k1_abs" in e else {}),
@@ -88,12 +81,11 @@ def main() -> int:
     ap.add_argument("--out", default=None, help="results JSON (default: print only)")
     a = ap.parse_args()
     rows = []
-    with tempfile.TemporaryDirectory() as td:
-        for s in a.seeds:
-            point = replay_error(rendered(s, 1, a.refine_lens), Path(td) / "point.mcap", a.refine_lens)
-            area = replay_error(rendered(s, a.factor, a.refine_lens), Path(td) / "area.mcap", a.refine_lens)
-            rows.append({"seed": s, "point_sampled": point, "area_averaged": area})
-            print(json.dumps(rows[-1]), flush=True)
+    for s in a.seeds:
+        point = replay_error(rendered(s, 1, a.refine_lens), a.refine_lens)
+        area = replay_error(rendered(s, a.factor, a.refine_lens), a.refine_lens)
+        rows.append({"seed": s, "point_sampled": point, "area_averaged": area})
+        print(json.dumps(rows[-1]), flush=True)
     summary = {}
     for kind in ("point_sampled", "area_averaged"):
         fx = np.array([r[kind]["fx_pct"] for r in rows])
