@@ -18,7 +18,8 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "bench"))
-from measure import replay_synthetic, run_pool, write_results  # noqa: E402
+from measure import run_pool, write_results  # noqa: E402
+from synthetic_replay import replay_synthetic  # noqa: E402
 
 SCALES = (0.94, 0.96, 0.98, 0.99, 1.0, 1.01, 1.02, 1.04, 1.06)
 

@@ -133,29 +133,6 @@ def last_sigma_fx_pct(report: dict) -> float | None:
     return 100 * px / last["candidate"]["fx"] if px else None
 
 
-def replay_synthetic(seq, hook=None, **over) -> dict:
-    """`selfcal_ros.replay.replay` of a synthetic sequence with launch_configs/synthetic.yaml on the CPU (and the
-    parameters `over`) -> its report. hook(calibrator) -> calibrator, when given, sees (and may wrap) the calibrator the replay makes: the
-    factory is patched for this replay only (a pool worker runs other cases after it)."""
-    import tempfile
-
-    import selfcal_ros.loading as loading
-    from selfcal_ros.data.synthetic import write_bag
-    from selfcal_ros.params import load_params_yaml
-    from selfcal_ros.replay import replay
-
-    repo = Path(__file__).resolve().parents[1]
-    params = {**load_params_yaml(str(repo / "launch_configs" / "synthetic.yaml")), "device": "cpu", **over}
-    make = loading.calibrator_from_params
-    if hook is not None:
-        loading.calibrator_from_params = lambda *a, **k: hook(make(*a, **k))
-    try:
-        with tempfile.TemporaryDirectory() as td:
-            return replay(write_bag(seq, Path(td) / "b.mcap"), params)
-    finally:
-        loading.calibrator_from_params = make
-
-
 def write_results(out: str | Path, script: str, **body) -> None:
     """bench/results JSON: results_header(script) then `body`, written to `out`."""
     Path(out).write_text(json.dumps({**results_header(script), **body}, indent=1) + "\n")

@@ -22,7 +22,8 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "bench"))
-from measure import replay_synthetic, write_results  # noqa: E402
+from measure import write_results  # noqa: E402
+from synthetic_replay import replay_synthetic  # noqa: E402
 
 LENS_D = (-0.28, 0.07, 0.0, 0.0, 0.0)     # bench_distortion's D
 

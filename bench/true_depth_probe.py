@@ -15,7 +15,8 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "bench"))
-from measure import replay_synthetic, run_pool, write_results  # noqa: E402
+from measure import run_pool, write_results  # noqa: E402
+from synthetic_replay import replay_synthetic  # noqa: E402
 
 
 def _case(spec: tuple[int, bool]) -> dict:
